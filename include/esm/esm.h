@@ -1,0 +1,44 @@
+// esm: ESMStereo stereo depth in plain C++ -- the one public include.
+//
+//   #include <esm/esm.h>
+//
+// Everything is header-only; internal headers refuse to be included on
+// their own. Errors are reported by throwing esm::Error (see core/error.h).
+#pragma once
+#define ESM_INSIDE_ESM_H 1
+
+#include "esm/version.h"
+
+#include "esm/core/error.h"
+#include "esm/core/half.h"
+#include "esm/core/tensor.h"
+#include "esm/core/arena.h"
+#include "esm/core/parallel.h"
+
+// Operators: parameters, output shape, scalar reference path (the spec).
+#include "esm/ops/activation.h"
+#include "esm/ops/conv2d.h"
+#include "esm/ops/conv_transpose2d.h"
+#include "esm/ops/conv3d.h"
+#include "esm/ops/conv_transpose3d.h"
+#include "esm/ops/batchnorm.h"
+#include "esm/ops/squeeze_excite.h"
+#include "esm/ops/layernorm.h"
+#include "esm/ops/pixel_shuffle.h"
+#include "esm/ops/channel_shuffle.h"
+#include "esm/ops/concat.h"
+#include "esm/ops/pad.h"
+#include "esm/ops/resize.h"
+#include "esm/ops/elementwise.h"
+#include "esm/ops/cost_volume.h"
+#include "esm/ops/regression.h"
+
+// I/O: checksums, ESMW weights, PyTorch checkpoints.
+#include "esm/io/crc32.h"
+#include "esm/io/file.h"
+#include "esm/io/esmw.h"
+#include "esm/io/zip.h"
+#include "esm/io/pickle.h"
+#include "esm/io/checkpoint.h"
+
+#undef ESM_INSIDE_ESM_H

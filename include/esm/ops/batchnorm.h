@@ -1,0 +1,5 @@
+// esm op: batchnorm (placeholder: being written)
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/batchnorm.h directly"
+#endif

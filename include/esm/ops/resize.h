@@ -1,0 +1,5 @@
+// esm op: resize (placeholder: being written)
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/resize.h directly"
+#endif
