@@ -40,5 +40,23 @@
 #include "esm/io/zip.h"
 #include "esm/io/pickle.h"
 #include "esm/io/checkpoint.h"
+#include "esm/io/image.h"
+#include "esm/io/colormap.h"
+#include "esm/eval/metrics.h"
+
+// Model: weight store and layers, synthetic weights, network parts.
+#include "esm/model/layers.h"
+#include "esm/model/synthetic.h"
+#include "esm/model/backbone.h"
+#include "esm/model/spec.h"
+#include "esm/model/feature_up.h"
+#include "esm/model/stems.h"
+#include "esm/model/cost.h"
+#include "esm/model/aggregation.h"
+#include "esm/model/refinement.h"
+#include "esm/model/esm_upsample.h"
+#include "esm/model/esmstereo.h"
+#include "esm/model/api.h"
+
 
 #undef ESM_INSIDE_ESM_H

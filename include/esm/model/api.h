@@ -1,0 +1,234 @@
+// esm: the public inference API.
+//
+//   esm::Model m = esm::Model::load("esmstereo_l_gwc.esmw");
+//   esm::Disparity d = m.infer(left, right);   // 8-bit images, same size
+//   float px = d.at(x, y);                     // disparity in pixels
+//
+// infer() converts to RGB float (x / 255, ImageNet mean/std), pads the top
+// and right with zeros (after normalisation) to multiples of 32, runs the
+// network and crops the result back to the input size.
+//
+// Buffers: activations come from an esm::Arena owned by the Model, and the
+// padded input tensors are kept, so repeated calls at one resolution reuse
+// the same memory. Not yet allocation-free: the backbone and a few op
+// outputs still allocate per call, and infer() returns a fresh Disparity.
+// A Model is not safe to use from two threads at once.
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/model/api.h directly"
+#endif
+
+#include <algorithm>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <string>
+#include <utility>
+#include <vector>
+
+namespace esm {
+
+// Images: esm::Image (esm/io/image.h), 8-bit interleaved HWC; channels
+// 1 = grey (replicated to RGB), 3 = RGB, 4 = RGBA (alpha ignored).
+
+// A disparity map in pixels at the input resolution, row-major.
+struct Disparity {
+  int width = 0, height = 0;
+  std::vector<float> values;
+  float at(int x, int y) const {
+    ESM_REQUIRE(x >= 0 && x < width && y >= 0 && y < height, ErrorCode::InvalidArgument, "Disparity::at(", x, ", ",
+                y, ") outside the ", width, "x", height, " map");
+    return values[static_cast<std::size_t>(y) * static_cast<std::size_t>(width) + static_cast<std::size_t>(x)];
+  }
+};
+
+namespace detail {
+
+// ImageNet normalisation of one 8-bit image into rows [top, top + h) and
+// columns [0, w) of a zero-filled [1, 3, Hp, Wp] tensor, in float32 as
+// torchvision does it: (p / 255 - mean) / std.
+inline void normalise_into(const Image& img, Tensor& t, int64_t top) {
+  static const float kMean[3] = {0.485f, 0.456f, 0.406f};
+  static const float kStd[3] = {0.229f, 0.224f, 0.225f};
+  const int64_t H = t.dim(2), W = t.dim(3);
+  float* p = t.data<float>();
+  std::fill(p, p + t.numel(), 0.0f);
+  const int ch = img.channels;
+  for (int c = 0; c < 3; ++c) {
+    const int src_c = ch == 1 ? 0 : c;
+    float* plane = p + c * H * W;
+    for (int y = 0; y < img.height; ++y) {
+      const uint8_t* row = img.pixels.data() + static_cast<std::size_t>(y) * static_cast<std::size_t>(img.width) * ch;
+      float* out = plane + (top + y) * W;
+      for (int x = 0; x < img.width; ++x) {
+        const float v = static_cast<float>(row[static_cast<std::size_t>(x) * ch + src_c]) / 255.0f;
+        out[x] = (v - kMean[c]) / kStd[c];
+      }
+    }
+  }
+}
+
+inline void check_image(const Image& img, const char* which) {
+  ESM_REQUIRE(img.width > 0 && img.height > 0, ErrorCode::InvalidArgument, which, " image is empty (", img.width,
+              "x", img.height, ")");
+  ESM_REQUIRE(img.channels == 1 || img.channels == 3 || img.channels == 4, ErrorCode::InvalidArgument, which,
+              " image has ", img.channels, " channels; supported: 1 (grey), 3 (RGB), 4 (RGBA)");
+  const uint64_t need = uint64_t(img.width) * uint64_t(img.height) * uint64_t(img.channels);
+  ESM_REQUIRE(img.pixels.size() == need, ErrorCode::InvalidArgument, which, " image holds ", img.pixels.size(),
+              " bytes, expected ", need, " for ", img.width, "x", img.height, "x", img.channels);
+}
+
+inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
+
+}  // namespace detail
+
+class Model {
+ public:
+  // An .esmw weight file (variant and cost volume read from the file).
+  static Model load(const std::string& esmw_path) {
+    // One read: the file's format and checksums are validated here...
+    WeightFile wf = load_esmw(esmw_path, nullptr);
+    const ModelConfig cfg = wf.config();
+    std::vector<TensorSpec> expect = model::model_param_specs(cfg);
+    for (auto& kv : wf.tensors())  // int64 BatchNorm counters are allowed, and ignored
+      if (model::WeightStore::ends_with(kv.first, "num_batches_tracked")) expect.push_back({kv.first, kv.second.shape()});
+    // ...then the tensor list is checked against the variant's spec (same bytes, no second read).
+    try {
+      wf = load_esmw_from_memory(wf.buffer(), &expect);
+    } catch (const Error& e) {
+      throw Error(e.code(), "ESMW file '" + esmw_path + "' (" + cfg.name() + "): " + e.what());
+    }
+    std::map<std::string, Tensor> w;
+    for (const TensorSpec& s : expect) w[s.name] = wf.get_float(s.name);
+    return from_weights(cfg, std::move(w));
+  }
+
+  // Float32 weights by state-dict name (a leading `module.` is stripped).
+  // Every entry of model_param_specs(cfg) must be present with its shape;
+  // others (e.g. num_batches_tracked) are ignored.
+  static Model from_weights(const ModelConfig& cfg, std::map<std::string, Tensor> weights) {
+    std::map<std::string, Tensor> w;
+    for (auto& kv : weights) {
+      std::string name = kv.first;
+      if (name.compare(0, 7, "module.") == 0) name = name.substr(7);
+      w[name] = std::move(kv.second);
+    }
+    std::map<std::string, Tensor> used;
+    for (const TensorSpec& s : model::model_param_specs(cfg)) {
+      auto it = w.find(s.name);
+      ESM_REQUIRE(it != w.end(), ErrorCode::Format, "weights: missing tensor '", s.name, "' of the ",
+                  cfg.name(), " model");
+      ESM_REQUIRE(it->second.shape() == s.shape, ErrorCode::ShapeMismatch, "weights: tensor '", s.name,
+                  "' has shape ", it->second.shape().str(), ", expected ", s.shape.str());
+      ESM_REQUIRE(it->second.dtype() != DType::I64, ErrorCode::Format, "weights: tensor '", s.name,
+                  "' is int64, expected a float tensor");
+      used[s.name] = it->second.dtype() == DType::F32 ? it->second.contiguous() : it->second.to_float();
+    }
+    Model m;
+    m.s_ = std::make_unique<State>(cfg, std::move(used));
+    return m;
+  }
+
+  // The deterministic synthetic weights of docs/synthetic-weights.md.
+  static Model synthetic(const ModelConfig& cfg, uint64_t seed = 2024) {
+    std::vector<std::pair<std::string, std::vector<int64_t>>> specs;
+    for (const TensorSpec& s : model::model_param_specs(cfg)) specs.emplace_back(s.name, s.shape.to_vector());
+    return from_weights(cfg, model::synthetic_weights(specs, seed));
+  }
+
+  Model(Model&&) noexcept = default;
+  Model& operator=(Model&&) noexcept = default;
+
+  const ModelConfig& config() const { return state().cfg; }
+
+  // Disparity in pixels at the input resolution.
+  Disparity infer(const Image& left, const Image& right) {
+    detail::check_image(left, "left");
+    detail::check_image(right, "right");
+    ESM_REQUIRE(left.width == right.width && left.height == right.height, ErrorCode::ShapeMismatch,
+                "left image is ", left.width, "x", left.height, " but right image is ", right.width, "x",
+                right.height);
+    State& s = state();
+    const int64_t H = left.height, W = left.width;
+    const int64_t Hp = detail::round_up32(H), Wp = detail::round_up32(W);
+    const Shape in{1, 3, Hp, Wp};
+    if (!s.left_in.defined() || s.left_in.shape() != in) {
+      s.left_in = Tensor::zeros(in);
+      s.right_in = Tensor::zeros(in);
+    }
+    const int64_t top = Hp - H;
+    detail::normalise_into(left, s.left_in, top);
+    detail::normalise_into(right, s.right_in, top);
+    Tensor full = run(s.left_in, s.right_in, model::ForwardOptions());
+    Disparity d;
+    d.width = left.width;
+    d.height = left.height;
+    d.values.resize(static_cast<std::size_t>(H * W));
+    const float* p = full.data<float>();
+    for (int64_t y = 0; y < H; ++y)
+      std::copy(p + (top + y) * Wp, p + (top + y) * Wp + W, d.values.begin() + y * W);
+    return d;
+  }
+
+  // Normalised, padded [1, 3, H, W] (H, W multiples of 32) -> final [1, H, W] (pixels, times 4).
+  Tensor infer_tensor(const Tensor& left, const Tensor& right) {
+    return run(left, right, model::ForwardOptions()).clone();
+  }
+
+  // infer_tensor with the initial disparity replaced by `init_disp`
+  // ([1, 1, H/cv, W/cv]): runs the ESM steps from a given init (tests).
+  Tensor infer_tensor_from_init(const Tensor& left, const Tensor& right, const Tensor& init_disp) {
+    model::ForwardOptions o;
+    o.init_disp = init_disp;
+    return run(left, right, o).clone();
+  }
+
+  // Keep every named stage output of the next runs (deep copies) in stages().
+  void set_keep_stages(bool on) {
+    state().keep = on;
+    if (!on) state().stages.clear();
+  }
+  const std::map<std::string, Tensor>& stages() const { return state().stages; }
+
+  // Bytes the activation arena holds (stable across calls at one size).
+  std::size_t arena_bytes() const { return state().arena.reserved(); }
+
+ private:
+  struct State {
+    State(const ModelConfig& c, std::map<std::string, Tensor> w) : cfg(c), ws(std::move(w)), net(ws, c) {}
+    ModelConfig cfg;
+    model::WeightStore ws;
+    model::EsmStereoNet net;
+    Arena arena;
+    Tensor left_in, right_in;
+    bool keep = false;
+    std::map<std::string, Tensor> stages;
+  };
+
+  Model() = default;
+  State& state() {
+    ESM_REQUIRE(s_ != nullptr, ErrorCode::InvalidArgument, "use of a moved-from esm::Model");
+    return *s_;
+  }
+  const State& state() const {
+    ESM_REQUIRE(s_ != nullptr, ErrorCode::InvalidArgument, "use of a moved-from esm::Model");
+    return *s_;
+  }
+
+  // The result is an arena view, valid until the next run.
+  Tensor run(const Tensor& left, const Tensor& right, const model::ForwardOptions& opt) {
+    State& s = state();
+    s.arena.reset();
+    model::RunContext ctx;
+    ctx.arena = &s.arena;
+    if (s.keep) {
+      s.stages.clear();
+      ctx.stages = &s.stages;
+    }
+    return s.net.forward(left, right, ctx, opt);
+  }
+
+  std::unique_ptr<State> s_;
+};
+
+}  // namespace esm

@@ -1,0 +1,192 @@
+// esm model: the ESMStereo network (all six variants).
+//
+// forward(left, right): normalised, padded images [1, 3, H, W] (H, W
+// multiples of 32) -> the final disparity [1, H, W] in pixels (the last
+// ESM output times 4). Layers are built once from a WeightStore with
+// BatchNorm folded and activations fused.
+//
+// Data flow (cv = cost-volume scale, D = max_disp / cv):
+//   features = backbone(image)                     5 maps at 1/2 .. 1/32
+//   L, M: features = FeatUp(features)              [x4, x8, x16, x32]
+//   stems = stem_2, stem_4 (, stem_8 (, stem_16))  of each image
+//   match = desc(conv(cat(feature at 1/cv, last stem)))
+//   S: att = semantic(features[3]); f2 = conv_f2(features[3]); f0 = conv_f0(features[0])
+//   volume = gwc (32 groups) or norm-correlation of (match_left, match_right)
+//   cost = aggregation_out(agg(stem(volume)))      [1, 1, D, H/cv, W/cv]
+//   init = top-2 softmax regression (L) or sum_d cost[d] * d (S, M)
+//   disparity = ESM upsampling steps(init), times 4
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/model/esmstereo.h directly"
+#endif
+
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace esm {
+namespace model {
+
+struct ForwardOptions {
+  // When defined, replaces the regressed initial disparity (a test hook to
+  // run the ESM steps from the reference's own init). Shape [1, 1, H/cv, W/cv].
+  Tensor init_disp;
+};
+
+class EsmStereoNet {
+ public:
+  EsmStereoNet(const WeightStore& ws, const ModelConfig& c)
+      : cfg_(c), dims_(variant_dims(c)), backbone_(ws, dims_.backbone) {
+    if (dims_.cv_scale == 4 || dims_.cv_scale == 8) feature_up_ = FeatUp(ws, dims_.cv_scale);
+    stems_ = Stems(ws, dims_.num_stems);
+    match_ = MatchingHead(ws);
+    if (c.variant == Variant::S) {
+      conv_f2_ = basic_conv(ws, "conv_f2", ConvKind::Conv2d, geom(3, 1, 1));
+      conv_f0_ = basic_conv(ws, "conv_f0", ConvKind::Conv2d, geom(3, 1, 1));
+      semantic_ = make_semantic(ws);
+    }
+    cost_ = CostStem(ws, c.cost, dims_.disparities);
+    aggregation_ = Aggregation3d(ws, "aggregation_out");
+    upsample_ = EsmUpsample(ws, c.variant);
+  }
+
+  const ModelConfig& config() const { return cfg_; }
+  const VariantDims& dims() const { return dims_; }
+
+  Tensor forward(const Tensor& left, const Tensor& right, const RunContext& ctx,
+                 const ForwardOptions& opt = ForwardOptions()) const {
+    check_input(left, "left");
+    check_input(right, "right");
+    ESM_REQUIRE(left.shape() == right.shape(), ErrorCode::ShapeMismatch, "left image ", left.shape().str(),
+                " and right image ", right.shape().str(), " differ in size");
+    const bool S = cfg_.variant == Variant::S;
+
+    // Features.
+    // The backbone records its own timm-stage names; give it the arena only.
+    RunContext bctx;
+    bctx.arena = ctx.arena;
+    ctx.keep("input_left", left);
+    ctx.keep("input_right", right);
+    std::vector<Tensor> fl = backbone_.forward(left, bctx);
+    std::vector<Tensor> fr = backbone_.forward(right, bctx);
+    ESM_CHECK(fl.size() == 5 && fr.size() == 5);
+    keep_list(ctx, "feat", fl, fr);
+    if (!S) {
+      fl = feature_up_.forward(fl, ctx);
+      fr = feature_up_.forward(fr, ctx);
+      keep_list(ctx, "featup", fl, fr);
+    }
+    std::vector<Tensor> sl = stems_.forward(left, ctx);
+    std::vector<Tensor> sr = stems_.forward(right, ctx);
+    for (std::size_t i = 0; i < sl.size(); ++i) {
+      ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]);
+      ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]);
+    }
+
+    // Matching features at 1/cv: feature index 0 (L: 1/4), 1 (M: 1/8), 3 (S: 1/16).
+    const std::size_t mi = cfg_.variant == Variant::L ? 0 : cfg_.variant == Variant::M ? 1 : 3;
+    Tensor ml = match_.forward(fl[mi], sl.back(), ctx);
+    Tensor mr = match_.forward(fr[mi], sr.back(), ctx);
+    ctx.keep("match_left", ml);
+    ctx.keep("match_right", mr);
+
+    Tensor att, f2, f0;
+    if (S) {
+      att = semantic_.forward(fl[3], ctx);
+      ctx.keep("att", att.reshape(Shape{att.dim(0), att.dim(1), 1, att.dim(2), att.dim(3)}));
+    }
+
+    // Cost volume and aggregation.
+    Tensor vol = cost_.volume(ml, mr, ctx);
+    ctx.keep("volume", vol);
+    Tensor v = cost_.forward(vol, att, ctx);
+    ctx.keep("volume_agg", v);
+    Tensor cost = aggregation_.forward(v, ctx);
+    ctx.keep("cost", cost);
+
+    // Initial disparity [1, 1, h, w].
+    const Shape c4{cost.dim(0), cost.dim(2), cost.dim(3), cost.dim(4)};
+    Tensor init = ctx.alloc(Shape{cost.dim(0), 1, cost.dim(3), cost.dim(4)});
+    if (cfg_.variant == Variant::L) {
+      ops::TopkRegressionParams p;
+      p.k = 2;
+      ops::regression_topk(cost.reshape(c4), init, p);
+    } else {
+      ops::regression_weighted(cost.reshape(c4), init);
+    }
+    ctx.keep("init_disp", init);
+    if (opt.init_disp.defined()) {
+      ESM_REQUIRE(opt.init_disp.shape() == init.shape(), ErrorCode::ShapeMismatch, "init_disp override has shape ",
+                  opt.init_disp.shape().str(), ", expected ", init.shape().str());
+      init = opt.init_disp.contiguous();
+    }
+
+    if (S) {
+      f2 = conv_f2_.forward(fl[3], ctx);
+      f0 = conv_f0_.forward(fl[0], ctx);
+      ctx.keep("f2", f2);
+      ctx.keep("f0", f0);
+    }
+
+    // ESM steps, wired per variant (follow the shapes, not the reference's argument names).
+    std::vector<EsmStepFeatures> wires;
+    switch (cfg_.variant) {
+      case Variant::L:  // fl = [x4, x8, x16, x32]
+        wires = {{fl[0], fl[1], fl[0]}, {sl[0], fl[0], sl[0]}};
+        break;
+      case Variant::M:  // fl = [x4, x8, x16, x32]
+        wires = {{fl[1], fl[2], fl[1]}, {fl[0], fl[1], fl[0]}, {sl[0], fl[0], sl[0]}};
+        break;
+      case Variant::S:  // fl = [x2, x4, x8, x16, x32]
+        wires = {{f2, f2, fl[2]}, {fl[1], fl[1], f0}};
+        break;
+    }
+    ESM_CHECK(wires.size() == upsample_.num_steps());
+    Tensor d = init;
+    for (std::size_t i = 0; i < wires.size(); ++i) {
+      const std::string name = "esm" + std::to_string(i + 1);
+      d = upsample_.step(i).forward(d, wires[i], name, ctx);
+      ctx.keep(name + "_disp", d);
+    }
+
+    Tensor out = ctx.alloc(Shape{d.dim(0), d.dim(2), d.dim(3)});
+    ops::scale(d.reshape(out.shape()), out, 4.0f);
+    ctx.keep("final", out);
+    return out;
+  }
+
+ private:
+  static void keep_list(const RunContext& ctx, const std::string& tag, const std::vector<Tensor>& l,
+                        const std::vector<Tensor>& r) {
+    if (!ctx.keeping()) return;
+    for (std::size_t i = 0; i < l.size(); ++i) {
+      ctx.keep(tag + "_left_" + std::to_string(i), l[i]);
+      ctx.keep(tag + "_right_" + std::to_string(i), r[i]);
+    }
+  }
+
+  static void check_input(const Tensor& x, const char* which) {
+    require_f32(x, 4, "ESMStereo", which);
+    ESM_REQUIRE(x.dim(0) == 1 && x.dim(1) == 3, ErrorCode::ShapeMismatch, "ESMStereo: ", which,
+                " image must be [1, 3, H, W], got ", x.shape().str());
+    ESM_REQUIRE(x.dim(2) > 0 && x.dim(3) > 0 && x.dim(2) % 32 == 0 && x.dim(3) % 32 == 0,
+                ErrorCode::ShapeMismatch, "ESMStereo: ", which, " image height and width must be positive multiples of 32, got ",
+                x.shape().str(), " (pad first)");
+  }
+
+  ModelConfig cfg_;
+  VariantDims dims_;
+  Backbone backbone_;
+  FeatUp feature_up_;
+  Stems stems_;
+  MatchingHead match_;
+  ConvLayer conv_f2_, conv_f0_;
+  ConvSeq semantic_;
+  CostStem cost_;
+  Aggregation3d aggregation_;
+  EsmUpsample upsample_;
+};
+
+}  // namespace model
+}  // namespace esm
