@@ -34,6 +34,7 @@
 //   * and re-run the ESM steps from the golden init_disp, where every ESM
 //     stage and the final map must again match tightly.
 #include "support/golden.h"
+#include "support/model_golden.h"
 
 #include <algorithm>
 #include <cmath>
@@ -50,55 +51,13 @@ using esm::ModelConfig;
 using esm::Shape;
 using esm::Tensor;
 using esm::Variant;
+using namespace esm_test;  // model goldens: kVariants, read_manifest, ...
 
 namespace {
 
 constexpr uint64_t kSeed = 2024;
 constexpr double kRtol = 1e-4;
 constexpr double kAtolScale = 2e-5;
-
-struct Variant6 {
-  const char* tag;
-  Variant v;
-  CostVolume c;
-};
-const Variant6 kVariants[] = {{"S_gwc", Variant::S, CostVolume::Gwc}, {"S_nc", Variant::S, CostVolume::NormCorr},
-                              {"M_gwc", Variant::M, CostVolume::Gwc}, {"M_nc", Variant::M, CostVolume::NormCorr},
-                              {"L_gwc", Variant::L, CostVolume::Gwc}, {"L_nc", Variant::L, CostVolume::NormCorr}};
-
-ModelConfig config_of(const Variant6& v) {
-  ModelConfig c;
-  c.variant = v.v;
-  c.cost = v.c;
-  c.max_disp = 192;
-  return c;
-}
-
-struct ManifestEntry {
-  std::string stage, path;
-  std::vector<int64_t> shape;
-};
-
-std::vector<ManifestEntry> read_manifest(const std::string& tag) {
-  std::ifstream f(esm_test::golden_path("model/" + tag + "/manifest.txt"));
-  REQUIRE_MESSAGE(f.good(), "missing golden manifest for ", tag);
-  std::vector<ManifestEntry> out;
-  std::string line;
-  while (std::getline(f, line)) {
-    if (line.empty()) continue;
-    std::istringstream ls(line);
-    ManifestEntry e;
-    std::string dtype;
-    ls >> e.stage >> e.path >> dtype;
-    REQUIRE(dtype == "float32");
-    int64_t d;
-    while (ls >> d) e.shape.push_back(d);
-    out.push_back(e);
-  }
-  return out;
-}
-
-Tensor load_model_golden(const std::string& rel) { return esm_test::load_golden("model/" + rel); }
 
 double max_abs_of(const Tensor& t) {
   double m = 0;
@@ -148,18 +107,6 @@ Tensor crop_final(const Tensor& full, int64_t h, int64_t w) {
   for (int64_t y = 0; y < h; ++y)
     for (int64_t x = 0; x < w; ++x) out.at({0, y, x}) = full.at({0, top + y, x});
   return out;
-}
-
-esm::Image image_from_golden(const std::string& rel) {
-  Tensor t = load_model_golden(rel);  // int32 [H, W, 3] as float
-  REQUIRE(t.rank() == 3);
-  esm::Image im;
-  im.height = static_cast<int>(t.dim(0));
-  im.width = static_cast<int>(t.dim(1));
-  im.channels = static_cast<int>(t.dim(2));
-  im.pixels.resize(static_cast<std::size_t>(t.numel()));
-  for (int64_t i = 0; i < t.numel(); ++i) im.pixels[static_cast<std::size_t>(i)] = static_cast<uint8_t>(t.data<float>()[i]);
-  return im;
 }
 
 bool before_cost(const std::string& stage) {

@@ -56,6 +56,7 @@
 #include "esm/model/refinement.h"
 #include "esm/model/esm_upsample.h"
 #include "esm/model/esmstereo.h"
+#include "esm/model/convert.h"
 #include "esm/model/api.h"
 
 

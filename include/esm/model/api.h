@@ -84,8 +84,21 @@ inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
 
 class Model {
  public:
-  // An .esmw weight file (variant and cost volume read from the file).
-  static Model load(const std::string& esmw_path) {
+  // A weight file: an .esmw (variant and cost volume read from the file),
+  // or a PyTorch checkpoint (.ckpt/.pth, the reference training scripts'
+  // format), converted on the fly with the variant inferred from its keys.
+  static Model load(const std::string& path) {
+    if (!looks_like_esmw(path)) {
+      ConvertedWeights cw = convert_checkpoint_file(path);
+      std::map<std::string, Tensor> w;
+      for (auto& kv : cw.tensors) w[kv.first] = kv.second;
+      return from_weights(cw.config, std::move(w));
+    }
+    return load_esmw_file(path);
+  }
+
+  // An .esmw weight file only.
+  static Model load_esmw_file(const std::string& esmw_path) {
     // One read: the file's format and checksums are validated here...
     WeightFile wf = load_esmw(esmw_path, nullptr);
     const ModelConfig cfg = wf.config();
