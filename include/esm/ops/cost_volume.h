@@ -1,5 +1,167 @@
-// esm op: cost_volume (placeholder: being written)
+// esm ops: stereo cost volumes (build_gwc_volume, build_norm_correlation_volume).
+//
+// For every disparity d in [0, max_disp) and pixel (y, x):
+//   gwc:       V[n, g, d, y, x] = mean over the Cg = C / G channels c of group g
+//                                 (channels g*Cg .. g*Cg + Cg - 1) of fL[c, y, x] * fR[c, y, x - d]
+//   norm-corr: V[n, 0, d, y, x] = mean over all C channels of
+//                                 (fL[c, y, x] / (|fL[:, y, x]| + eps)) * (fR[c, y, x - d] / (|fR[:, y, x - d]| + eps))
+//              with |.| the L2 norm over all channels of that pixel.
+// Both are 0 where x < d (so every d >= W gives an all-zero slice: max_disp
+// may exceed the width).
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/cost_volume.h directly"
 #endif
+
+#include <cmath>
+#include <vector>
+
+namespace esm {
+namespace ops {
+
+struct GwcVolumeParams {
+  int64_t max_disp = 0;  // D, the number of disparities at the volume's resolution (must be set)
+  int groups = 32;       // G; must divide C
+};
+
+struct NormCorrVolumeParams {
+  int64_t max_disp = 0;  // D (must be set)
+  float eps = 1e-5f;     // added to each pixel's L2 norm
+};
+
+namespace detail {
+inline void cost_volume_check(const Shape& fl, const Shape& fr, int64_t max_disp, const char* op) {
+  ESM_REQUIRE(fl.rank() == 4, ErrorCode::ShapeMismatch, op, ": fl must be [N, C, H, W], got ", fl.str());
+  ESM_REQUIRE(fr == fl, ErrorCode::ShapeMismatch, op, ": fr ", fr.str(), " must have the shape of fl ", fl.str());
+  ESM_REQUIRE(fl[1] >= 1, ErrorCode::InvalidArgument, op, ": features must have C >= 1, got ", fl.str());
+  ESM_REQUIRE(max_disp >= 1, ErrorCode::InvalidArgument, op, ": max_disp must be >= 1, got ", max_disp);
+  ESM_REQUIRE(max_disp <= (int64_t(1) << 20), ErrorCode::InvalidArgument, op, ": max_disp ", max_disp,
+              " is absurdly large");
+}
+}  // namespace detail
+
+// fl, fr [N, C, H, W] -> [N, G, D, H, W].
+inline Shape gwc_volume_output_shape(const Shape& fl, const Shape& fr, const GwcVolumeParams& p) {
+  detail::cost_volume_check(fl, fr, p.max_disp, "gwc_volume");
+  ESM_REQUIRE(p.groups >= 1, ErrorCode::InvalidArgument, "gwc_volume: groups must be >= 1, got ", p.groups);
+  ESM_REQUIRE(fl[1] % p.groups == 0, ErrorCode::ShapeMismatch, "gwc_volume: channels (", fl[1],
+              ") must be divisible by groups (", p.groups, ")");
+  return Shape{fl[0], static_cast<int64_t>(p.groups), p.max_disp, fl[2], fl[3]};
+}
+
+inline void gwc_volume_ref(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
+  require_f32(fl, 4, "gwc_volume", "fl");
+  require_f32(fr, 4, "gwc_volume", "fr");
+  const Shape out = gwc_volume_output_shape(fl.shape(), fr.shape(), p);
+  require_out(y, out, "gwc_volume");
+  const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3);
+  const int64_t G = p.groups, Cg = C / G, D = p.max_disp, HW = H * W;
+  const float* pl = fl.data<float>();
+  const float* pr = fr.data<float>();
+  float* py = y.data<float>();
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t g = 0; g < G; ++g) {
+      const float* L = pl + (n * C + g * Cg) * HW;
+      const float* R = pr + (n * C + g * Cg) * HW;
+      for (int64_t d = 0; d < D; ++d) {
+        float* V = py + ((n * G + g) * D + d) * HW;
+        for (int64_t h = 0; h < H; ++h)
+          for (int64_t x = 0; x < W; ++x) {
+            if (x < d) {
+              V[h * W + x] = 0.0f;
+              continue;
+            }
+            double s = 0.0;
+            for (int64_t c = 0; c < Cg; ++c) {
+              const float prod = L[c * HW + h * W + x] * R[c * HW + h * W + x - d];
+              s += prod;
+            }
+            V[h * W + x] = static_cast<float>(s) / static_cast<float>(Cg);
+          }
+      }
+    }
+}
+
+inline Tensor gwc_volume_ref(const Tensor& fl, const Tensor& fr, const GwcVolumeParams& p) {
+  Tensor y = Tensor::zeros(gwc_volume_output_shape(fl.shape(), fr.shape(), p));
+  gwc_volume_ref(fl, fr, y, p);
+  return y;
+}
+
+// Dispatch entry point (today: the reference path).
+inline void gwc_volume(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
+  gwc_volume_ref(fl, fr, y, p);
+}
+
+inline Tensor gwc_volume(const Tensor& fl, const Tensor& fr, const GwcVolumeParams& p) {
+  return gwc_volume_ref(fl, fr, p);
+}
+
+// fl, fr [N, C, H, W] -> [N, 1, D, H, W].
+inline Shape norm_corr_volume_output_shape(const Shape& fl, const Shape& fr, const NormCorrVolumeParams& p) {
+  detail::cost_volume_check(fl, fr, p.max_disp, "norm_corr_volume");
+  ESM_REQUIRE(std::isfinite(p.eps) && p.eps > 0.0f, ErrorCode::InvalidArgument,
+              "norm_corr_volume: eps must be finite and > 0, got ", p.eps);
+  return Shape{fl[0], 1, p.max_disp, fl[2], fl[3]};
+}
+
+namespace detail {
+// f / (|f| + eps) per pixel, |f| the L2 norm over channels: [C, H*W] -> [C, H*W].
+inline void normalize_pixels(const float* f, int64_t C, int64_t HW, float eps, float* out) {
+  for (int64_t i = 0; i < HW; ++i) {
+    double s = 0.0;
+    for (int64_t c = 0; c < C; ++c) s += static_cast<double>(f[c * HW + i]) * f[c * HW + i];
+    const float denom = static_cast<float>(std::sqrt(s)) + eps;
+    for (int64_t c = 0; c < C; ++c) out[c * HW + i] = f[c * HW + i] / denom;
+  }
+}
+}  // namespace detail
+
+inline void norm_corr_volume_ref(const Tensor& fl, const Tensor& fr, Tensor& y, const NormCorrVolumeParams& p) {
+  require_f32(fl, 4, "norm_corr_volume", "fl");
+  require_f32(fr, 4, "norm_corr_volume", "fr");
+  const Shape out = norm_corr_volume_output_shape(fl.shape(), fr.shape(), p);
+  require_out(y, out, "norm_corr_volume");
+  const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3), D = p.max_disp, HW = H * W;
+  std::vector<float> nl(static_cast<std::size_t>(C * HW)), nr(static_cast<std::size_t>(C * HW));
+  float* py = y.data<float>();
+  for (int64_t n = 0; n < N; ++n) {
+    detail::normalize_pixels(fl.data<float>() + n * C * HW, C, HW, p.eps, nl.data());
+    detail::normalize_pixels(fr.data<float>() + n * C * HW, C, HW, p.eps, nr.data());
+    for (int64_t d = 0; d < D; ++d) {
+      float* V = py + (n * D + d) * HW;
+      for (int64_t h = 0; h < H; ++h)
+        for (int64_t x = 0; x < W; ++x) {
+          if (x < d) {
+            V[h * W + x] = 0.0f;
+            continue;
+          }
+          double s = 0.0;
+          for (int64_t c = 0; c < C; ++c) {
+            const float prod = nl[static_cast<std::size_t>(c * HW + h * W + x)] *
+                               nr[static_cast<std::size_t>(c * HW + h * W + x - d)];
+            s += prod;
+          }
+          V[h * W + x] = static_cast<float>(s) / static_cast<float>(C);
+        }
+    }
+  }
+}
+
+inline Tensor norm_corr_volume_ref(const Tensor& fl, const Tensor& fr, const NormCorrVolumeParams& p) {
+  Tensor y = Tensor::zeros(norm_corr_volume_output_shape(fl.shape(), fr.shape(), p));
+  norm_corr_volume_ref(fl, fr, y, p);
+  return y;
+}
+
+// Dispatch entry point (today: the reference path).
+inline void norm_corr_volume(const Tensor& fl, const Tensor& fr, Tensor& y, const NormCorrVolumeParams& p) {
+  norm_corr_volume_ref(fl, fr, y, p);
+}
+
+inline Tensor norm_corr_volume(const Tensor& fl, const Tensor& fr, const NormCorrVolumeParams& p) {
+  return norm_corr_volume_ref(fl, fr, p);
+}
+
+}  // namespace ops
+}  // namespace esm

@@ -1,5 +1,116 @@
-// esm op: squeeze_excite (placeholder: being written)
+// esm op: squeeze-and-excitation, as in timm's efficientnet blocks.
+//
+//   s = mean over H, W of x                 [N, C, 1, 1]
+//   r = act(conv1x1(s, w_reduce) + b_reduce)  [N, R, 1, 1]   (act = SiLU)
+//   e = gate(conv1x1(r, w_expand) + b_expand) [N, C, 1, 1]   (gate = sigmoid)
+//   y = x * e                                 [N, C, H, W]
+//
+// The two 1x1 convolutions act on a single pixel, so they are plain
+// matrix-vector products written out here (no dependency on conv2d.h).
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/squeeze_excite.h directly"
 #endif
+
+#include <vector>
+
+namespace esm {
+namespace ops {
+
+struct SqueezeExciteParams {
+  Activation act = Activation::SiLU;      // after the reduce conv
+  Activation gate = Activation::Sigmoid;  // after the expand conv
+};
+
+// x [N, C, H, W], w_reduce [R, C, 1, 1], w_expand [C, R, 1, 1] -> [N, C, H, W].
+inline Shape squeeze_excite_output_shape(const Shape& x, const Shape& w_reduce, const Shape& w_expand,
+                                         const SqueezeExciteParams& /*p*/) {
+  ESM_REQUIRE(x.rank() == 4, ErrorCode::ShapeMismatch, "squeeze_excite: x must be [N, C, H, W], got ", x.str());
+  ESM_REQUIRE(x[2] >= 1 && x[3] >= 1, ErrorCode::InvalidArgument,
+              "squeeze_excite: x must have H, W >= 1 (the mean over H, W is undefined), got ", x.str());
+  ESM_REQUIRE(w_reduce.rank() == 4 && w_reduce[1] == x[1] && w_reduce[2] == 1 && w_reduce[3] == 1 &&
+                  w_reduce[0] >= 1,
+              ErrorCode::ShapeMismatch, "squeeze_excite: w_reduce must be [R, ", x[1], ", 1, 1] with R >= 1, got ",
+              w_reduce.str());
+  ESM_REQUIRE(w_expand.rank() == 4 && w_expand[0] == x[1] && w_expand[1] == w_reduce[0] && w_expand[2] == 1 &&
+                  w_expand[3] == 1,
+              ErrorCode::ShapeMismatch, "squeeze_excite: w_expand must be [", x[1], ", ", w_reduce[0],
+              ", 1, 1], got ", w_expand.str());
+  return x;
+}
+
+// y = x * gate(conv1x1(act(conv1x1(mean_hw(x), w_reduce) + b_reduce), w_expand) + b_expand).
+// b_reduce [R] and b_expand [C] may be nullptr (no bias). `y` may alias `x`.
+inline void squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
+                               const Tensor& w_expand, const Tensor* b_expand, Tensor& y,
+                               const SqueezeExciteParams& p) {
+  require_f32(x, 4, "squeeze_excite", "x");
+  require_f32(w_reduce, 4, "squeeze_excite", "w_reduce");
+  require_f32(w_expand, 4, "squeeze_excite", "w_expand");
+  const Shape out = squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p);
+  const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3), R = w_reduce.dim(0);
+  if (b_reduce) {
+    require_f32(*b_reduce, 1, "squeeze_excite", "b_reduce");
+    ESM_REQUIRE(b_reduce->dim(0) == R, ErrorCode::ShapeMismatch, "squeeze_excite: b_reduce must be [", R,
+                "], got ", b_reduce->shape().str());
+  }
+  if (b_expand) {
+    require_f32(*b_expand, 1, "squeeze_excite", "b_expand");
+    ESM_REQUIRE(b_expand->dim(0) == C, ErrorCode::ShapeMismatch, "squeeze_excite: b_expand must be [", C,
+                "], got ", b_expand->shape().str());
+  }
+  require_out(y, out, "squeeze_excite");
+
+  const float* px = x.data<float>();
+  const float* wr = w_reduce.data<float>();  // [R, C]
+  const float* we = w_expand.data<float>();  // [C, R]
+  const float* br = b_reduce ? b_reduce->data<float>() : nullptr;
+  const float* be = b_expand ? b_expand->data<float>() : nullptr;
+  float* py = y.data<float>();
+  std::vector<float> mean(static_cast<std::size_t>(C)), hidden(static_cast<std::size_t>(R)),
+      gate(static_cast<std::size_t>(C));
+  for (int64_t n = 0; n < N; ++n) {
+    const float* xn = px + n * C * HW;
+    for (int64_t c = 0; c < C; ++c) {  // squeeze: mean over H, W
+      double s = 0.0;
+      for (int64_t i = 0; i < HW; ++i) s += xn[c * HW + i];
+      mean[static_cast<std::size_t>(c)] = static_cast<float>(s / static_cast<double>(HW));
+    }
+    for (int64_t r = 0; r < R; ++r) {  // reduce: [R, C] x [C]
+      double s = br ? br[r] : 0.0;
+      for (int64_t c = 0; c < C; ++c) s += static_cast<double>(wr[r * C + c]) * mean[static_cast<std::size_t>(c)];
+      hidden[static_cast<std::size_t>(r)] = apply_activation(p.act, static_cast<float>(s));
+    }
+    for (int64_t c = 0; c < C; ++c) {  // expand: [C, R] x [R]
+      double s = be ? be[c] : 0.0;
+      for (int64_t r = 0; r < R; ++r) s += static_cast<double>(we[c * R + r]) * hidden[static_cast<std::size_t>(r)];
+      gate[static_cast<std::size_t>(c)] = apply_activation(p.gate, static_cast<float>(s));
+    }
+    float* yn = py + n * C * HW;
+    for (int64_t c = 0; c < C; ++c) {  // excite
+      const float g = gate[static_cast<std::size_t>(c)];
+      for (int64_t i = 0; i < HW; ++i) yn[c * HW + i] = xn[c * HW + i] * g;
+    }
+  }
+}
+
+inline Tensor squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
+                                 const Tensor& w_expand, const Tensor* b_expand, const SqueezeExciteParams& p) {
+  Tensor y = Tensor::zeros(squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p));
+  squeeze_excite_ref(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
+  return y;
+}
+
+// Dispatch entry point (today: the reference path).
+inline void squeeze_excite(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce, const Tensor& w_expand,
+                           const Tensor* b_expand, Tensor& y, const SqueezeExciteParams& p = {}) {
+  squeeze_excite_ref(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
+}
+
+inline Tensor squeeze_excite(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce, const Tensor& w_expand,
+                             const Tensor* b_expand, const SqueezeExciteParams& p = {}) {
+  return squeeze_excite_ref(x, w_reduce, b_reduce, w_expand, b_expand, p);
+}
+
+}  // namespace ops
+}  // namespace esm

@@ -1,0 +1,436 @@
+// esm fast paths: convolutions on the implicit-GEMM engine (gemm.h) and a
+// direct depthwise kernel. All take the reference's detail::ConvGeom (2-d
+// convs use depth 1) and contiguous float32 NC(D)HW data; the dispatcher
+// (dispatch.h) validates shapes before calling them.
+//
+//   conv_pointwise    1x1(x1) kernels, stride 1, no padding: Y = W * X per
+//                     image and group, B read straight from x (no copy).
+//   conv_forward_gemm any forward conv (kernel, stride, padding, dilation,
+//                     groups): x is copied once into a zero-padded,
+//                     stride-phase-split buffer X[c][pd][ph][pw][d'][h'][w']
+//                     (padded coordinate = d'*stride + pd, ...), so that each
+//                     tap (ci, a, i, j) is one constant offset and output
+//                     rows are contiguous runs: the GEMM needs no im2col.
+//                     The copy is the size of the padded input.
+//   conv_transpose_phase  transposed convs by sub-pixel decomposition: the
+//                     outputs o = s*u + rho of each stride phase rho form a
+//                     stride-1 correlation of the padded input with the taps
+//                     k where (rho + pad - k*dil) is divisible by s, input
+//                     offset e = (rho + pad - k*dil) / s. Each phase is one
+//                     GEMM over (Cin/G * its taps); no col2im, no scatter-add,
+//                     no intermediate larger than the padded input.
+//   conv_depthwise2d  groups == Cin == Cout (2-d, any kernel/stride/
+//                     dilation): per channel, a phase-split padded copy of
+//                     the plane, then rows of SIMD FMAs along W (4 vectors
+//                     in flight), bias + activation fused.
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/simd/conv_fast.h directly"
+#endif
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace esm {
+namespace ops {
+namespace simd {
+
+// Layout of a zero-padded, stride-phase-split copy of an input: per dim a
+// left pad, a phase count s and an extent Lc per phase; a channel occupies
+// plane = s0*s1*s2 * Lc0*Lc1*Lc2 floats, ordered [p0][p1][p2][l0][l1][l2],
+// holding x[c, l0*s0 + p0 - padl0, l1*s1 + p1 - padl1, l2*s2 + p2 - padl2]
+// (zero outside x).
+struct PhaseBuffer {
+  int64_t in[3] = {1, 1, 1};
+  int64_t padl[3] = {0, 0, 0};
+  int64_t s[3] = {1, 1, 1};
+  int64_t Lc[3] = {1, 1, 1};
+  int64_t plane() const { return s[0] * s[1] * s[2] * Lc[0] * Lc[1] * Lc[2]; }
+  int64_t rows_per_channel() const { return s[0] * s[1] * s[2] * Lc[0] * Lc[1]; }
+};
+
+// Fills buffer rows [r0, r1) (a row = Lc[2] floats; rows of all channels
+// numbered consecutively) from x [planes, in0, in1, in2].
+inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, int64_t r0, int64_t r1) {
+  const int64_t L2 = b.Lc[2];
+  for (int64_t r = r0; r < r1; ++r) {
+    int64_t t = r;
+    const int64_t l1 = t % b.Lc[1];
+    t /= b.Lc[1];
+    const int64_t l0 = t % b.Lc[0];
+    t /= b.Lc[0];
+    const int64_t p2 = t % b.s[2];
+    t /= b.s[2];
+    const int64_t p1 = t % b.s[1];
+    t /= b.s[1];
+    const int64_t p0 = t % b.s[0];
+    const int64_t c = t / b.s[0];
+    float* dst = buf + r * L2;
+    const int64_t i0 = l0 * b.s[0] + p0 - b.padl[0], i1 = l1 * b.s[1] + p1 - b.padl[1];
+    if (i0 < 0 || i0 >= b.in[0] || i1 < 0 || i1 >= b.in[1]) {
+      std::memset(dst, 0, sizeof(float) * static_cast<std::size_t>(L2));
+      continue;
+    }
+    const float* src = x + ((c * b.in[0] + i0) * b.in[1] + i1) * b.in[2];
+    // valid l2: 0 <= l2*s2 + p2 - padl2 < in2
+    const int64_t off = p2 - b.padl[2];
+    int64_t lo = off >= 0 ? 0 : ceil_div(-off, b.s[2]);
+    int64_t hi = (b.in[2] - 1 - off) < 0 ? 0 : (b.in[2] - 1 - off) / b.s[2] + 1;
+    lo = std::min(lo, L2);
+    hi = std::max(lo, std::min(hi, L2));
+    if (lo > 0) std::memset(dst, 0, sizeof(float) * static_cast<std::size_t>(lo));
+    if (b.s[2] == 1) {
+      if (hi > lo) std::memcpy(dst + lo, src + lo + off, sizeof(float) * static_cast<std::size_t>(hi - lo));
+    } else {
+      const int64_t s2 = b.s[2];
+      for (int64_t l = lo; l < hi; ++l) dst[l] = src[l * s2 + off];
+    }
+    if (hi < L2) std::memset(dst + hi, 0, sizeof(float) * static_cast<std::size_t>(L2 - hi));
+  }
+}
+
+// Fills the whole buffer for `planes` channels (OpenMP over rows) and zeroes
+// `slack` floats after it.
+inline void fill_phase_buffer(const float* x, int64_t planes, const PhaseBuffer& b, float* buf, int64_t slack) {
+  const int64_t rows = planes * b.rows_per_channel();
+  const double work = double(rows) * double(b.Lc[2]);
+  (void)work;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (work > 65536.0)
+#endif
+  for (int64_t r = 0; r < rows; ++r) fill_phase_rows(x, b, buf, r, r + 1);
+  std::memset(buf + planes * b.plane(), 0, sizeof(float) * static_cast<std::size_t>(slack));
+}
+
+namespace detail {
+
+// Packs every group's weights (OpenMP over groups x panels).
+template <typename F>
+inline void pack_groups(float* out, int64_t G, int64_t M, int64_t K, F&& a) {
+  const int64_t panels = ceil_div(M, kMR);
+  const int64_t gstride = packed_weights_size(M, K);
+  const int64_t total = G * panels;
+  const double work = double(G) * double(M) * double(K);
+  (void)work;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (work > 65536.0)
+#endif
+  for (int64_t t = 0; t < total; ++t) {
+    const int64_t g = t / panels, p = t % panels;
+    float* o = out + g * gstride + p * K * kMR;
+    for (int64_t k = 0; k < K; ++k)
+      for (int r = 0; r < kMR; ++r) {
+        const int64_t m = p * kMR + r;
+        o[k * kMR + r] = m < M ? a(g, m, k) : 0.0f;
+      }
+  }
+}
+
+inline Scratch& scratch_buffer() {
+  thread_local Scratch s;
+  return s;
+}
+inline Scratch& scratch_weights() {
+  thread_local Scratch s;
+  return s;
+}
+
+}  // namespace detail
+
+// 1x1(x1) kernel, stride 1, no padding: a plain GEMM per image and group.
+inline void conv_pointwise(const float* x, const float* w, const float* bias, float* y,
+                           const ::esm::ops::detail::ConvGeom& g, Activation act) {
+  const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
+  const int64_t P = g.in[0] * g.in[1] * g.in[2];
+  const int64_t K = cin_g;
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * packed_weights_size(cout_g, K)));
+  detail::pack_groups(Ap, G, cout_g, K, [&](int64_t gg, int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
+  GemmConv c;
+  c.N = g.n, c.G = G, c.cout_g = cout_g;
+  c.X = x;
+  c.x_len = g.n * g.cin * P;
+  c.x_block = cin_g * P;
+  c.slice = P, c.row = P;
+  c.Y = y;
+  c.OD = 1, c.OH = 1, c.OW = P;
+  c.bias = bias;
+  c.act = act;
+  GemmPhase ph;
+  ph.K = K;
+  ph.koff.resize(static_cast<std::size_t>(K));
+  for (int64_t k = 0; k < K; ++k) ph.koff[static_cast<std::size_t>(k)] = k * P;
+  ph.A = Ap;
+  ph.a_group_stride = packed_weights_size(cout_g, K);
+  ph.UD = 1, ph.UH = 1, ph.UW = P;
+  c.phases.push_back(std::move(ph));
+  run_gemm_conv(c);
+}
+
+// Any forward convolution, on the phase-split padded copy of x.
+inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
+                              const ::esm::ops::detail::ConvGeom& g, Activation act) {
+  const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
+  const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = cin_g * KK;
+  PhaseBuffer b;
+  for (int d = 0; d < 3; ++d) {
+    b.in[d] = g.in[d];
+    b.padl[d] = g.pad[d];
+    b.s[d] = g.stride[d];
+    b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+  }
+  const int64_t plane = b.plane();
+  const int64_t slack = kNR + b.Lc[2] + 64;
+  const int64_t planes = g.n * g.cin;
+  float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
+  fill_phase_buffer(x, planes, b, buf, slack);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * packed_weights_size(cout_g, K)));
+  detail::pack_groups(Ap, G, cout_g, K, [&](int64_t gg, int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
+  GemmConv c;
+  c.N = g.n, c.G = G, c.cout_g = cout_g;
+  c.X = buf;
+  c.x_len = planes * plane + slack;
+  c.x_block = cin_g * plane;
+  c.slice = b.Lc[1] * b.Lc[2];
+  c.row = b.Lc[2];
+  c.Y = y;
+  c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
+  c.bias = bias;
+  c.act = act;
+  GemmPhase ph;
+  ph.K = K;
+  ph.koff.resize(static_cast<std::size_t>(K));
+  for (int64_t ci = 0; ci < cin_g; ++ci)
+    for (int64_t a = 0; a < g.k[0]; ++a)
+      for (int64_t i = 0; i < g.k[1]; ++i)
+        for (int64_t j = 0; j < g.k[2]; ++j) {
+          const int64_t ta = a * g.dil[0], ti = i * g.dil[1], tj = j * g.dil[2];
+          const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
+          const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
+          const int64_t k = ((ci * g.k[0] + a) * g.k[1] + i) * g.k[2] + j;
+          ph.koff[static_cast<std::size_t>(k)] =
+              ci * plane + (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] + oi * b.Lc[2] + oj;
+        }
+  ph.A = Ap;
+  ph.a_group_stride = packed_weights_size(cout_g, K);
+  ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
+  c.phases.push_back(std::move(ph));
+  run_gemm_conv(c);
+}
+
+// Transposed convolution by stride-phase decomposition.
+// w: [Cin, Cout/G, k0, k1, k2].
+inline void conv_transpose_phase(const float* x, const float* w, const float* bias, float* y,
+                                 const ::esm::ops::detail::ConvGeom& g, Activation act) {
+  const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
+  const int64_t KK = g.k[0] * g.k[1] * g.k[2];
+  struct Tap {
+    int64_t k, e;
+  };
+  // taps[d][rho], U[d][rho]
+  std::vector<std::vector<Tap>> taps[3];
+  std::vector<int64_t> U[3];
+  int64_t PL[3] = {0, 0, 0}, PR[3] = {0, 0, 0};
+  for (int d = 0; d < 3; ++d) {
+    const int64_t s = g.stride[d], p = g.pad[d], dl = g.dil[d], in = g.in[d], out = g.out[d];
+    taps[d].resize(static_cast<std::size_t>(s));
+    U[d].assign(static_cast<std::size_t>(s), 0);
+    for (int64_t rho = 0; rho < s; ++rho) {
+      const int64_t u = rho < out ? ceil_div(out - rho, s) : 0;
+      U[d][static_cast<std::size_t>(rho)] = u;
+      if (u == 0) continue;
+      for (int64_t k = 0; k < g.k[d]; ++k) {
+        const int64_t q = rho + p - k * dl;
+        if (q % s != 0) continue;
+        const int64_t e = q / s;  // input index = u + e
+        if (e > in - 1 || e + u - 1 < 0) continue;  // never inside x
+        taps[d][static_cast<std::size_t>(rho)].push_back(Tap{k, e});
+        PL[d] = std::max(PL[d], -e);
+        PR[d] = std::max(PR[d], e + u - 1 - (in - 1));
+      }
+    }
+  }
+  PhaseBuffer b;
+  for (int d = 0; d < 3; ++d) {
+    b.in[d] = g.in[d];
+    b.padl[d] = PL[d];
+    b.s[d] = 1;
+    b.Lc[d] = PL[d] + g.in[d] + PR[d];
+  }
+  const int64_t plane = b.plane();
+  const int64_t slack = kNR + b.Lc[2] + 64;
+  const int64_t planes = g.n * g.cin;
+  float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
+  fill_phase_buffer(x, planes, b, buf, slack);
+
+  GemmConv c;
+  c.N = g.n, c.G = G, c.cout_g = cout_g;
+  c.X = buf;
+  c.x_len = planes * plane + slack;
+  c.x_block = cin_g * plane;
+  c.slice = b.Lc[1] * b.Lc[2];
+  c.row = b.Lc[2];
+  c.Y = y;
+  c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
+  c.sd = g.stride[0], c.sh = g.stride[1], c.sw = g.stride[2];
+  c.bias = bias;
+  c.act = act;
+  // Phases and their packed weights.
+  int64_t total_pack = 0;
+  for (int64_t r0 = 0; r0 < g.stride[0]; ++r0)
+    for (int64_t r1 = 0; r1 < g.stride[1]; ++r1)
+      for (int64_t r2 = 0; r2 < g.stride[2]; ++r2) {
+        const int64_t T = int64_t(taps[0][static_cast<std::size_t>(r0)].size()) *
+                          int64_t(taps[1][static_cast<std::size_t>(r1)].size()) *
+                          int64_t(taps[2][static_cast<std::size_t>(r2)].size());
+        total_pack += G * packed_weights_size(cout_g, cin_g * T);
+      }
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(std::max<int64_t>(total_pack, 1)));
+  int64_t pack_off = 0;
+  for (int64_t r0 = 0; r0 < g.stride[0]; ++r0)
+    for (int64_t r1 = 0; r1 < g.stride[1]; ++r1)
+      for (int64_t r2 = 0; r2 < g.stride[2]; ++r2) {
+        const auto& t0 = taps[0][static_cast<std::size_t>(r0)];
+        const auto& t1 = taps[1][static_cast<std::size_t>(r1)];
+        const auto& t2 = taps[2][static_cast<std::size_t>(r2)];
+        GemmPhase ph;
+        ph.UD = U[0][static_cast<std::size_t>(r0)];
+        ph.UH = U[1][static_cast<std::size_t>(r1)];
+        ph.UW = U[2][static_cast<std::size_t>(r2)];
+        ph.rd = r0, ph.rh = r1, ph.rw = r2;
+        const int64_t n0 = int64_t(t0.size()), n1 = int64_t(t1.size()), n2 = int64_t(t2.size());
+        const int64_t T = n0 * n1 * n2;
+        ph.K = cin_g * T;
+        ph.koff.resize(static_cast<std::size_t>(ph.K));
+        std::vector<int64_t> widx(static_cast<std::size_t>(T));
+        for (int64_t a = 0; a < n0; ++a)
+          for (int64_t i = 0; i < n1; ++i)
+            for (int64_t j = 0; j < n2; ++j) {
+              const int64_t t = (a * n1 + i) * n2 + j;
+              const Tap& A0 = t0[static_cast<std::size_t>(a)];
+              const Tap& A1 = t1[static_cast<std::size_t>(i)];
+              const Tap& A2 = t2[static_cast<std::size_t>(j)];
+              widx[static_cast<std::size_t>(t)] = (A0.k * g.k[1] + A1.k) * g.k[2] + A2.k;
+              const int64_t base = ((A0.e + PL[0]) * b.Lc[1] + (A1.e + PL[1])) * b.Lc[2] + (A2.e + PL[2]);
+              for (int64_t ci = 0; ci < cin_g; ++ci) ph.koff[static_cast<std::size_t>(ci * T + t)] = ci * plane + base;
+            }
+        ph.A = Ap + pack_off;
+        ph.a_group_stride = packed_weights_size(cout_g, ph.K);
+        if (ph.K > 0) {
+          detail::pack_groups(Ap + pack_off, G, cout_g, ph.K, [&](int64_t gg, int64_t m, int64_t k) {
+            const int64_t ci = k / T, t = k % T;
+            return w[((gg * cin_g + ci) * cout_g + m) * KK + widx[static_cast<std::size_t>(t)]];
+          });
+        }
+        pack_off += G * ph.a_group_stride;
+        if (ph.UD > 0 && ph.UH > 0 && ph.UW > 0) c.phases.push_back(std::move(ph));
+      }
+  run_gemm_conv(c);
+}
+
+namespace detail {
+
+template <Activation A>
+ESM_ALWAYS_INLINE void dw_store(float* y, int64_t n, const vf& v) {
+  if (n >= kW) {
+    vstore(y, act_v<A>(v));
+  } else {
+    alignas(64) float t[kW];
+    vstore(t, act_v<A>(v));
+    for (int64_t i = 0; i < n; ++i) y[i] = t[i];
+  }
+}
+
+// One channel: buf is its phase-split padded plane, toff the tap offsets.
+struct DwChannel {
+  const float* buf;
+  const int64_t* toff;
+  const float* wt;
+  int64_t ntap;
+  float bias;
+  float* y;
+  int64_t OH, OW, row;
+
+  template <Activation A>
+  void operator()() const {
+    const vf b = vset(bias);
+    for (int64_t oh = 0; oh < OH; ++oh) {
+      const float* base = buf + oh * row;
+      float* yr = y + oh * OW;
+      int64_t ow = 0;
+      for (; ow + 4 * kW <= OW; ow += 4 * kW) {
+        vf a0 = b, a1 = b, a2 = b, a3 = b;
+        for (int64_t t = 0; t < ntap; ++t) {
+          const vf wv = vset(wt[t]);
+          const float* p = base + toff[t] + ow;
+          a0 = vfma(wv, vload(p), a0);
+          a1 = vfma(wv, vload(p + kW), a1);
+          a2 = vfma(wv, vload(p + 2 * kW), a2);
+          a3 = vfma(wv, vload(p + 3 * kW), a3);
+        }
+        vstore(yr + ow, act_v<A>(a0));
+        vstore(yr + ow + kW, act_v<A>(a1));
+        vstore(yr + ow + 2 * kW, act_v<A>(a2));
+        vstore(yr + ow + 3 * kW, act_v<A>(a3));
+      }
+      for (; ow < OW; ow += kW) {
+        vf a0 = b;
+        for (int64_t t = 0; t < ntap; ++t) a0 = vfma(vset(wt[t]), vload(base + toff[t] + ow), a0);
+        dw_store<A>(yr + ow, OW - ow, a0);
+      }
+    }
+  }
+};
+
+}  // namespace detail
+
+// Depthwise 2-d convolution: groups == Cin == Cout, g.k[0] == 1.
+inline void conv_depthwise2d(const float* x, const float* w, const float* bias, float* y,
+                             const ::esm::ops::detail::ConvGeom& g, Activation act) {
+  PhaseBuffer b;
+  for (int d = 0; d < 3; ++d) {
+    b.in[d] = g.in[d];
+    b.padl[d] = g.pad[d];
+    b.s[d] = g.stride[d];
+    b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+  }
+  const int64_t plane = b.plane();
+  const int64_t slack = 4 * kW + b.Lc[2] + 64;
+  const int64_t KH = g.k[1], KW = g.k[2], ntap = KH * KW;
+  std::vector<int64_t> toff(static_cast<std::size_t>(ntap));
+  for (int64_t i = 0; i < KH; ++i)
+    for (int64_t j = 0; j < KW; ++j) {
+      const int64_t ti = i * g.dil[1], tj = j * g.dil[2];
+      const int64_t pi = ti % b.s[1], pj = tj % b.s[2];
+      toff[static_cast<std::size_t>(i * KW + j)] =
+          ((pi * b.s[2] + pj) * b.Lc[1] + ti / b.s[1]) * b.Lc[2] + tj / b.s[2];
+    }
+  const int64_t C = g.cin, planes = g.n * C;
+  const int64_t OHW = g.out[1] * g.out[2];
+  const double work = double(planes) * double(OHW) * double(ntap);
+  (void)work;
+  PhaseBuffer b1 = b;  // one channel at a time
+#if defined(_OPENMP)
+#pragma omp parallel if (work > 2e5)
+#endif
+  {
+    thread_local Scratch tbuf;
+    float* pb = tbuf.get(static_cast<std::size_t>(plane + slack));
+    std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1)
+#endif
+    for (int64_t pc = 0; pc < planes; ++pc) {
+      const int64_t c = pc % C;
+      fill_phase_rows(x + pc * g.in[1] * g.in[2], b1, pb, 0, b1.rows_per_channel());
+      detail::DwChannel ch{pb, toff.data(), w + c * ntap, ntap, bias ? bias[c] : 0.0f, y + pc * OHW,
+                           g.out[1], g.out[2], b.Lc[2]};
+      with_activation(act, ch);
+    }
+  }
+}
+
+}  // namespace simd
+}  // namespace ops
+}  // namespace esm
