@@ -18,3 +18,18 @@ foreach(src ${_esm_tests})
   add_test(NAME ${name} COMMAND ${name} WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
   set_tests_properties(${name} PROPERTIES TIMEOUT 1800)
 endforeach()
+
+# test_cli runs the tools as subprocesses (from ESM_BINARY_DIR): build them first.
+if(TARGET test_cli AND ESM_BUILD_EXAMPLES AND TARGET esm-depth)
+  add_dependencies(test_cli esm-depth esm-convert esm-eval)
+  target_compile_definitions(test_cli PRIVATE ESM_TEST_TOOLS=1)
+endif()
+
+# Packaging: install into a temporary prefix and build examples/consumer with find_package(esm).
+if(ESM_INSTALL)
+  add_test(NAME install_consumer
+           COMMAND ${CMAKE_COMMAND} "-DESM_BUILD_DIR=${PROJECT_BINARY_DIR}" "-DESM_SOURCE_DIR=${PROJECT_SOURCE_DIR}"
+                   "-DWORK_DIR=${CMAKE_CURRENT_BINARY_DIR}/install_consumer" "-DCXX=${CMAKE_CXX_COMPILER}"
+                   "-DGENERATOR=${CMAKE_GENERATOR}" -P "${CMAKE_CURRENT_SOURCE_DIR}/install_consumer.cmake")
+  set_tests_properties(install_consumer PROPERTIES TIMEOUT 600)
+endif()

@@ -14,6 +14,7 @@
 #include "esm/core/tensor.h"
 #include "esm/core/arena.h"
 #include "esm/core/parallel.h"
+#include "esm/core/profile.h"
 
 // Operators: parameters, output shape, scalar reference path (the spec).
 #include "esm/ops/activation.h"
@@ -21,6 +22,12 @@
 #include "esm/ops/conv_transpose2d.h"
 #include "esm/ops/conv3d.h"
 #include "esm/ops/conv_transpose3d.h"
+// Fast convolution paths (xsimd + OpenMP) and the dispatcher that routes
+// the conv entry points above (after them: it needs their parameter types).
+#include "esm/ops/simd/simd.h"
+#include "esm/ops/simd/gemm.h"
+#include "esm/ops/simd/conv_fast.h"
+#include "esm/ops/dispatch.h"
 #include "esm/ops/batchnorm.h"
 #include "esm/ops/squeeze_excite.h"
 #include "esm/ops/layernorm.h"
@@ -42,6 +49,7 @@
 #include "esm/io/checkpoint.h"
 #include "esm/io/image.h"
 #include "esm/io/colormap.h"
+#include "esm/io/calib.h"
 #include "esm/eval/metrics.h"
 
 // Model: weight store and layers, synthetic weights, network parts.

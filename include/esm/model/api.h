@@ -12,7 +12,27 @@
 // padded input tensors are kept, so repeated calls at one resolution reuse
 // the same memory. Not yet allocation-free: the backbone and a few op
 // outputs still allocate per call, and infer() returns a fresh Disparity.
-// A Model is not safe to use from two threads at once.
+//
+// Threads: separate Models share no mutable state, so two Models may run in
+// two threads at the same time (each op also uses OpenMP inside). One Model
+// may be called from several threads too: infer(), infer_tensor() and
+// infer_tensor_from_init() take a mutex inside the Model, so concurrent
+// calls run one after the other (same results as sequential calls, no
+// speed-up: use one Model per thread for that). The setters
+// (set_keep_stages, set_profiler, set_max_pixels) and stages() are not
+// synchronised: call them while no inference is running.
+//
+// Limits: infer() refuses (ResourceLimit, before allocating anything) an
+// input whose padded size exceeds max_pixels() -- default
+// kDefaultMaxPixels = 8 Mpx (8388608; a 3840x2160 frame pads to 3840x2176
+// and fits). Activations take roughly 2 KB (S), 1 KB (M) and 6 KB (L) per
+// padded pixel, so the default bounds the arena to ~15-50 GB; lower it with
+// set_max_pixels(n) on small machines, set_max_pixels(0) removes the limit.
+// The same limit applies to infer_tensor().
+//
+// Small images: any size from 1x1 up is accepted. The 1/16 cost volume of S
+// needs a padded input of at least 64x64 (M and L: 32x32), so infer() pads
+// small images further (zeros, top and right, as always) and crops back.
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/model/api.h directly"
@@ -22,6 +42,7 @@
 #include <cstdint>
 #include <map>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <utility>
 #include <vector>
@@ -79,6 +100,10 @@ inline void check_image(const Image& img, const char* which) {
 }
 
 inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
+
+// The smallest padded side the network runs at: S's 1/16 cost volume needs
+// at least 4 cells (its 5x5 convolutions pad by 1), so S needs 64, M and L 32.
+inline int64_t min_padded_side(Variant v) { return v == Variant::S ? 64 : 32; }
 
 }  // namespace detail
 
@@ -162,8 +187,11 @@ class Model {
                 "left image is ", left.width, "x", left.height, " but right image is ", right.width, "x",
                 right.height);
     State& s = state();
+    std::lock_guard<std::mutex> lock(s.mu);
     const int64_t H = left.height, W = left.width;
-    const int64_t Hp = detail::round_up32(H), Wp = detail::round_up32(W);
+    const int64_t min_side = detail::min_padded_side(s.cfg.variant);
+    const int64_t Hp = std::max(detail::round_up32(H), min_side), Wp = std::max(detail::round_up32(W), min_side);
+    check_pixels(s, Hp, Wp, str_cat(W, "x", H, " images (padded to ", Wp, "x", Hp, ")"));
     const Shape in{1, 3, Hp, Wp};
     if (!s.left_in.defined() || s.left_in.shape() != in) {
       s.left_in = Tensor::zeros(in);
@@ -185,12 +213,14 @@ class Model {
 
   // Normalised, padded [1, 3, H, W] (H, W multiples of 32) -> final [1, H, W] (pixels, times 4).
   Tensor infer_tensor(const Tensor& left, const Tensor& right) {
+    std::lock_guard<std::mutex> lock(state().mu);
     return run(left, right, model::ForwardOptions()).clone();
   }
 
   // infer_tensor with the initial disparity replaced by `init_disp`
   // ([1, 1, H/cv, W/cv]): runs the ESM steps from a given init (tests).
   Tensor infer_tensor_from_init(const Tensor& left, const Tensor& right, const Tensor& init_disp) {
+    std::lock_guard<std::mutex> lock(state().mu);
     model::ForwardOptions o;
     o.init_disp = init_disp;
     return run(left, right, o).clone();
@@ -202,6 +232,20 @@ class Model {
     if (!on) state().stages.clear();
   }
   const std::map<std::string, Tensor>& stages() const { return state().stages; }
+
+  // Time the stages and layers of the next runs into `p` (nullptr: stop).
+  // The Profiler must outlive its use; each run adds to it (see Profiler::runs()).
+  void set_profiler(Profiler* p) { state().profiler = p; }
+  Profiler* profiler() const { return state().profiler; }
+
+  // Largest padded input infer()/infer_tensor() accept, in pixels (H x W
+  // after padding); 0 = unlimited. See "Limits" at the top of this file.
+  static constexpr int64_t kDefaultMaxPixels = int64_t(1) << 23;
+  void set_max_pixels(int64_t pixels) {
+    ESM_REQUIRE(pixels >= 0, ErrorCode::InvalidArgument, "set_max_pixels: negative limit ", pixels);
+    state().max_pixels = pixels;
+  }
+  int64_t max_pixels() const { return state().max_pixels; }
 
   // Bytes the activation arena holds (stable across calls at one size).
   std::size_t arena_bytes() const { return state().arena.reserved(); }
@@ -215,7 +259,10 @@ class Model {
     Arena arena;
     Tensor left_in, right_in;
     bool keep = false;
+    int64_t max_pixels = kDefaultMaxPixels;
+    std::mutex mu;  // held by infer* for the whole call
     std::map<std::string, Tensor> stages;
+    Profiler* profiler = nullptr;
   };
 
   Model() = default;
@@ -228,12 +275,28 @@ class Model {
     return *s_;
   }
 
-  // The result is an arena view, valid until the next run.
+  // ResourceLimit unless an Hp x Wp padded input fits max_pixels.
+  static void check_pixels(const State& s, int64_t Hp, int64_t Wp, const std::string& what) {
+    ESM_REQUIRE(s.max_pixels == 0 || Hp * Wp <= s.max_pixels, ErrorCode::ResourceLimit, "infer: ", what, " are ",
+                Hp * Wp, " pixels, more than the limit of ", s.max_pixels,
+                " (Model::set_max_pixels; activations need ~1-6 KB per pixel)");
+  }
+
+  // The result is an arena view, valid until the next run. Callers hold s.mu.
   Tensor run(const Tensor& left, const Tensor& right, const model::ForwardOptions& opt) {
     State& s = state();
+    if (left.defined() && left.rank() == 4) {
+      const int64_t H = left.dim(2), W = left.dim(3), min_side = detail::min_padded_side(s.cfg.variant);
+      check_pixels(s, H, W, str_cat("input tensors of ", W, "x", H));
+      ESM_REQUIRE(H >= min_side && W >= min_side, ErrorCode::ShapeMismatch, "infer: the ", s.cfg.name(),
+                  " model needs padded inputs of at least ", min_side, "x", min_side, ", got ", W, "x", H,
+                  " (infer() pads small images itself)");
+    }
     s.arena.reset();
     model::RunContext ctx;
     ctx.arena = &s.arena;
+    ctx.profiler = s.profiler;
+    if (s.profiler) s.profiler->add_run();
     if (s.keep) {
       s.stages.clear();
       ctx.stages = &s.stages;

@@ -15,6 +15,10 @@
 //   cost = aggregation_out(agg(stem(volume)))      [1, 1, D, H/cv, W/cv]
 //   init = top-2 softmax regression (L) or sum_d cost[d] * d (S, M)
 //   disparity = ESM upsampling steps(init), times 4
+//
+// With ctx.profiler set, the four parts of the paper's runtime breakdown
+// are timed as stages (kStageFeatures .. kStageEsm, core/profile.h) and
+// every convolution as a layer inside its stage.
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/model/esmstereo.h directly"
@@ -63,9 +67,11 @@ class EsmStereoNet {
     const bool S = cfg_.variant == Variant::S;
 
     // Features.
-    // The backbone records its own timm-stage names; give it the arena only.
+    // The backbone records its own timm-stage names; give it the arena (and profiler) only.
+    Profiler::Scope stage_timer(ctx.profiler, kStageFeatures, true);
     RunContext bctx;
     bctx.arena = ctx.arena;
+    bctx.profiler = ctx.profiler;
     ctx.keep("input_left", left);
     ctx.keep("input_right", right);
     std::vector<Tensor> fl = backbone_.forward(left, bctx);
@@ -97,9 +103,14 @@ class EsmStereoNet {
       ctx.keep("att", att.reshape(Shape{att.dim(0), att.dim(1), 1, att.dim(2), att.dim(3)}));
     }
 
+    stage_timer.stop();
+
     // Cost volume and aggregation.
+    Profiler::Scope volume_timer(ctx.profiler, kStageCostVolume, true);
     Tensor vol = cost_.volume(ml, mr, ctx);
+    volume_timer.stop();
     ctx.keep("volume", vol);
+    Profiler::Scope agg_timer(ctx.profiler, kStageAggregation, true);
     Tensor v = cost_.forward(vol, att, ctx);
     ctx.keep("volume_agg", v);
     Tensor cost = aggregation_.forward(v, ctx);
@@ -121,7 +132,9 @@ class EsmStereoNet {
                   opt.init_disp.shape().str(), ", expected ", init.shape().str());
       init = opt.init_disp.contiguous();
     }
+    agg_timer.stop();
 
+    Profiler::Scope esm_timer(ctx.profiler, kStageEsm, true);
     if (S) {
       f2 = conv_f2_.forward(fl[3], ctx);
       f0 = conv_f0_.forward(fl[0], ctx);

@@ -8,7 +8,8 @@
 //
 // Forward passes take a RunContext: where activations come from (an Arena,
 // so repeated runs at one resolution reuse memory) and where named stage
-// outputs are recorded. The op glue at the end of this file (concat, crop,
+// outputs are recorded, and optionally a Profiler that times every
+// ConvLayer::forward and each network stage. The op glue at the end of this file (concat, crop,
 // resize, ...) allocates its outputs from the context.
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
@@ -71,6 +72,7 @@ class WeightStore {
 struct RunContext {
   Arena* arena = nullptr;                         // null: plain allocations
   std::map<std::string, Tensor>* stages = nullptr;  // null: stages not kept
+  Profiler* profiler = nullptr;                   // null: nothing timed
 
   Tensor alloc(const Shape& s) const { return arena ? arena->alloc(s) : Tensor::zeros(s); }
   bool keeping() const { return stages != nullptr; }
@@ -125,6 +127,7 @@ struct ConvLayer {
   // y = act(conv(x) + bias), y taken from the context.
   Tensor forward(const Tensor& x, const RunContext& ctx) const {
     Tensor y = ctx.alloc(output_shape(x.shape()));
+    Profiler::Scope timer(ctx.profiler, name, false, ctx.profiler ? macs(x.shape()) : 0);
     run(x, y);
     return y;
   }

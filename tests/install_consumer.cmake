@@ -1,0 +1,68 @@
+# CTest script: install esm into a temporary prefix, then configure, build
+# and run examples/consumer against it with find_package(esm).
+#   cmake -DESM_BUILD_DIR=... -DESM_SOURCE_DIR=... -DWORK_DIR=... -DCXX=... -DGENERATOR=... -P install_consumer.cmake
+foreach(v ESM_BUILD_DIR ESM_SOURCE_DIR WORK_DIR CXX GENERATOR)
+  if(NOT DEFINED ${v})
+    message(FATAL_ERROR "install_consumer.cmake: ${v} is not set")
+  endif()
+endforeach()
+
+function(step what)
+  execute_process(COMMAND ${ARGN} RESULT_VARIABLE rc OUTPUT_VARIABLE out ERROR_VARIABLE err)
+  if(NOT rc EQUAL 0)
+    message(FATAL_ERROR "${what} failed (${rc}):\n${out}\n${err}")
+  endif()
+  message(STATUS "${what}: ok")
+  set(step_output "${out}" PARENT_SCOPE)
+endfunction()
+
+file(REMOVE_RECURSE "${WORK_DIR}")
+set(prefix "${WORK_DIR}/prefix")
+step("install" "${CMAKE_COMMAND}" --install "${ESM_BUILD_DIR}" --prefix "${prefix}")
+
+# The installed layout.
+file(GLOB_RECURSE cfg "${prefix}/*/esmConfig.cmake")
+file(GLOB_RECURSE ver "${prefix}/*/esmConfigVersion.cmake")
+file(GLOB_RECURSE pc "${prefix}/*/esm.pc")
+foreach(f "${prefix}/include/esm/esm.h" "${prefix}/include/esm/io/calib.h" "${prefix}/include/esm/core/profile.h")
+  if(NOT EXISTS "${f}")
+    message(FATAL_ERROR "not installed: ${f}")
+  endif()
+endforeach()
+if(NOT cfg OR NOT ver OR NOT pc)
+  message(FATAL_ERROR "esmConfig.cmake, esmConfigVersion.cmake or esm.pc not installed under ${prefix}")
+endif()
+file(READ "${pc}" pc_text)
+if(NOT pc_text MATCHES "Cflags: -I\\\${includedir}" OR NOT pc_text MATCHES "prefix=\\\${pcfiledir}")
+  message(FATAL_ERROR "esm.pc looks wrong:\n${pc_text}")
+endif()
+
+# pkg-config sees the package too (when pkg-config is there).
+find_program(PKG_CONFIG_EXE NAMES pkg-config pkgconf)
+if(PKG_CONFIG_EXE)
+  get_filename_component(pc_dir "${pc}" DIRECTORY)
+  set(ENV{PKG_CONFIG_PATH} "${pc_dir}")
+  step("pkg-config" "${PKG_CONFIG_EXE}" --cflags --libs esm)
+  if(NOT step_output MATCHES "-I[^ ]*/include")
+    message(FATAL_ERROR "pkg-config --cflags esm gives no include folder: ${step_output}")
+  endif()
+endif()
+
+# The consumer: one small file against the installed package.
+set(build "${WORK_DIR}/build")
+step("configure consumer" "${CMAKE_COMMAND}" -S "${ESM_SOURCE_DIR}/examples/consumer" -B "${build}" -G "${GENERATOR}"
+     "-DCMAKE_CXX_COMPILER=${CXX}" -DCMAKE_BUILD_TYPE=Release "-DCMAKE_PREFIX_PATH=${prefix}")
+step("build consumer" "${CMAKE_COMMAND}" --build "${build}")
+set(consumer "${build}/esm-consumer")
+if(NOT EXISTS "${consumer}")
+  message(FATAL_ERROR "the consumer build made no ${consumer}")
+endif()
+set(data "${ESM_SOURCE_DIR}/examples/data")
+step("run consumer" "${consumer}" "${data}/left.png" "${data}/right.png" "${data}/calib.txt" "${WORK_DIR}/depth.pfm")
+if(NOT EXISTS "${WORK_DIR}/depth.pfm" OR NOT step_output MATCHES "741x497, ESMStereo S-gwc, depth in mm")
+  message(FATAL_ERROR "consumer output unexpected: ${step_output}")
+endif()
+file(READ "${WORK_DIR}/depth.pfm" head LIMIT 16)
+if(NOT head MATCHES "^Pf\n741 497\n-1\n")
+  message(FATAL_ERROR "depth.pfm has the header '${head}'")
+endif()
