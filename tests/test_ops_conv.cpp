@@ -157,7 +157,15 @@ void check_conv_case(const std::string& name, Kind expect_kind) {
   run_ref(k, x, w, bp, y.t, a);
   CHECK(y.intact());
   ESM_CHECK_CLOSE(y.t, want, kConvRtol, kConvAtol, name);
-  CHECK(identical(run_dispatch(k, x, w, bp, a), y.t));
+  {
+    // Forced to the reference path, the dispatch entry point is the reference, bit for bit.
+    esm::ops::ScopedPathPolicy ref(esm::ops::PathPolicy::ForceReference);
+    CHECK(identical(run_dispatch(k, x, w, bp, a), y.t));
+  }
+  // The default (fast) path meets the same PyTorch tolerance (test_ops_fast.cpp
+  // checks it against the reference path over a wider sweep).
+  const std::string label = name + " (dispatch, default path)";
+  ESM_CHECK_CLOSE(run_dispatch(k, x, w, bp, a), want, 1e-5, 1e-5, label);
 }
 
 // Checks that `f` throws esm::Error whose message contains `needle`.

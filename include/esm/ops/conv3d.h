@@ -82,9 +82,15 @@ inline Tensor conv3d_ref(const Tensor& x, const Tensor& w, const Tensor* bias, c
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+namespace detail {
+// Defined in esm/ops/dispatch.h (included by esm.h after the conv headers).
+inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p);
+}  // namespace detail
+
+// Dispatch entry point: the fastest path supporting the parameters, or the
+// one the path policy forces (esm/ops/dispatch.h). Same checks as conv3d_ref.
 inline void conv3d(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p) {
-  conv3d_ref(x, w, bias, y, p);
+  detail::conv3d_dispatch(x, w, bias, y, p);
 }
 
 inline Tensor conv3d(const Tensor& x, const Tensor& w, const Tensor* bias, const Conv3dParams& p) {

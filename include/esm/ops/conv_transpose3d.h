@@ -88,10 +88,17 @@ inline Tensor conv_transpose3d_ref(const Tensor& x, const Tensor& w, const Tenso
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+namespace detail {
+// Defined in esm/ops/dispatch.h (included by esm.h after the conv headers).
+inline void conv_transpose3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
+                                      const ConvTranspose3dParams& p);
+}  // namespace detail
+
+// Dispatch entry point: the fastest path supporting the parameters, or the
+// one the path policy forces (esm/ops/dispatch.h). Same checks as the ref.
 inline void conv_transpose3d(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
                              const ConvTranspose3dParams& p) {
-  conv_transpose3d_ref(x, w, bias, y, p);
+  detail::conv_transpose3d_dispatch(x, w, bias, y, p);
 }
 
 inline Tensor conv_transpose3d(const Tensor& x, const Tensor& w, const Tensor* bias,

@@ -3,15 +3,17 @@
 // convs use depth 1) and contiguous float32 NC(D)HW data; the dispatcher
 // (dispatch.h) validates shapes before calling them.
 //
-//   conv_pointwise    1x1(x1) kernels, stride 1, no padding: Y = W * X per
-//                     image and group, B read straight from x (no copy).
+//   conv_pointwise    1x1(x1) kernels, stride 1, any padding: Y = W * X per
+//                     image and group, B read straight from x (no copy); a
+//                     padded border is act(bias).
 //   conv_forward_gemm any forward conv (kernel, stride, padding, dilation,
 //                     groups): x is copied once into a zero-padded,
 //                     stride-phase-split buffer X[c][pd][ph][pw][d'][h'][w']
 //                     (padded coordinate = d'*stride + pd, ...), so that each
 //                     tap (ci, a, i, j) is one constant offset and output
 //                     rows are contiguous runs: the GEMM needs no im2col.
-//                     The copy is the size of the padded input.
+//                     The copy is the size of the padded input, made in
+//                     chunks of output slices/rows above 64 MiB.
 //   conv_transpose_phase  transposed convs by sub-pixel decomposition: the
 //                     outputs o = s*u + rho of each stride phase rho form a
 //                     stride-1 correlation of the padded input with the taps
@@ -40,13 +42,14 @@ namespace simd {
 // Layout of a zero-padded, stride-phase-split copy of an input: per dim a
 // left pad, a phase count s and an extent Lc per phase; a channel occupies
 // plane = s0*s1*s2 * Lc0*Lc1*Lc2 floats, ordered [p0][p1][p2][l0][l1][l2],
-// holding x[c, l0*s0 + p0 - padl0, l1*s1 + p1 - padl1, l2*s2 + p2 - padl2]
+// holding x[c, org0 + l0*s0 + p0 - padl0, org1 + l1*s1 + p1 - padl1, l2*s2 + p2 - padl2]
 // (zero outside x).
 struct PhaseBuffer {
   int64_t in[3] = {1, 1, 1};
   int64_t padl[3] = {0, 0, 0};
   int64_t s[3] = {1, 1, 1};
   int64_t Lc[3] = {1, 1, 1};
+  int64_t org[3] = {0, 0, 0};  // padded coordinate of l = 0, p = 0 (a chunk's window; org[2] must be 0)
   int64_t plane() const { return s[0] * s[1] * s[2] * Lc[0] * Lc[1] * Lc[2]; }
   int64_t rows_per_channel() const { return s[0] * s[1] * s[2] * Lc[0] * Lc[1]; }
 };
@@ -67,13 +70,45 @@ inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, in
     t /= b.s[1];
     const int64_t p0 = t % b.s[0];
     const int64_t c = t / b.s[0];
+    // Stride 2 along w: the p2 = 0 row also writes its p2 = 1 partner, so
+    // that the source row is read once and the split vectorises.
+    const bool pair = b.s[2] == 2;
+    if (pair && p2 == 1) continue;
     float* dst = buf + r * L2;
-    const int64_t i0 = l0 * b.s[0] + p0 - b.padl[0], i1 = l1 * b.s[1] + p1 - b.padl[1];
+    float* dst1 = dst + b.Lc[0] * b.Lc[1] * L2;  // the partner (pair only)
+    const int64_t i0 = b.org[0] + l0 * b.s[0] + p0 - b.padl[0], i1 = b.org[1] + l1 * b.s[1] + p1 - b.padl[1];
     if (i0 < 0 || i0 >= b.in[0] || i1 < 0 || i1 >= b.in[1]) {
       std::memset(dst, 0, sizeof(float) * static_cast<std::size_t>(L2));
+      if (pair) std::memset(dst1, 0, sizeof(float) * static_cast<std::size_t>(L2));
       continue;
     }
     const float* src = x + ((c * b.in[0] + i0) * b.in[1] + i1) * b.in[2];
+    if (pair) {
+      const int64_t W = b.in[2], pl = b.padl[2];
+      // interior: both 2l - pl and 2l + 1 - pl inside [0, W)
+      int64_t lo = (pl + 1) / 2;
+      int64_t hi = W - 2 + pl >= 0 ? (W - 2 + pl) / 2 + 1 : 0;
+      lo = std::min(lo, L2);
+      hi = std::max(lo, std::min(hi, L2));
+      for (int64_t l = 0; l < lo; ++l) {
+        const int64_t j = 2 * l - pl;
+        dst[l] = j >= 0 && j < W ? src[j] : 0.0f;
+        dst1[l] = j + 1 >= 0 && j + 1 < W ? src[j + 1] : 0.0f;
+      }
+      const float* s0 = src + (2 * lo - pl);
+      float* ESM_RESTRICT d0 = dst + lo;
+      float* ESM_RESTRICT d1 = dst1 + lo;
+      for (int64_t l = 0; l < hi - lo; ++l) {
+        d0[l] = s0[2 * l];
+        d1[l] = s0[2 * l + 1];
+      }
+      for (int64_t l = hi; l < L2; ++l) {
+        const int64_t j = 2 * l - pl;
+        dst[l] = j >= 0 && j < W ? src[j] : 0.0f;
+        dst1[l] = j + 1 >= 0 && j + 1 < W ? src[j + 1] : 0.0f;
+      }
+      continue;
+    }
     // valid l2: 0 <= l2*s2 + p2 - padl2 < in2
     const int64_t off = p2 - b.padl[2];
     int64_t lo = off >= 0 ? 0 : ceil_div(-off, b.s[2]);
@@ -91,42 +126,7 @@ inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, in
   }
 }
 
-// Fills the whole buffer for `planes` channels (OpenMP over rows) and zeroes
-// `slack` floats after it.
-inline void fill_phase_buffer(const float* x, int64_t planes, const PhaseBuffer& b, float* buf, int64_t slack) {
-  const int64_t rows = planes * b.rows_per_channel();
-  const double work = double(rows) * double(b.Lc[2]);
-  (void)work;
-#if defined(_OPENMP)
-#pragma omp parallel for schedule(static) if (work > 65536.0)
-#endif
-  for (int64_t r = 0; r < rows; ++r) fill_phase_rows(x, b, buf, r, r + 1);
-  std::memset(buf + planes * b.plane(), 0, sizeof(float) * static_cast<std::size_t>(slack));
-}
-
 namespace detail {
-
-// Packs every group's weights (OpenMP over groups x panels).
-template <typename F>
-inline void pack_groups(float* out, int64_t G, int64_t M, int64_t K, F&& a) {
-  const int64_t panels = ceil_div(M, kMR);
-  const int64_t gstride = packed_weights_size(M, K);
-  const int64_t total = G * panels;
-  const double work = double(G) * double(M) * double(K);
-  (void)work;
-#if defined(_OPENMP)
-#pragma omp parallel for schedule(static) if (work > 65536.0)
-#endif
-  for (int64_t t = 0; t < total; ++t) {
-    const int64_t g = t / panels, p = t % panels;
-    float* o = out + g * gstride + p * K * kMR;
-    for (int64_t k = 0; k < K; ++k)
-      for (int r = 0; r < kMR; ++r) {
-        const int64_t m = p * kMR + r;
-        o[k * kMR + r] = m < M ? a(g, m, k) : 0.0f;
-      }
-  }
-}
 
 inline Scratch& scratch_buffer() {
   thread_local Scratch s;
@@ -139,22 +139,23 @@ inline Scratch& scratch_weights() {
 
 }  // namespace detail
 
-// 1x1(x1) kernel, stride 1, no padding: a plain GEMM per image and group.
+// 1x1(x1) kernel, stride 1: a plain GEMM per image and group on x as it is
+// (no copy). With padding (ESM's dm*.3: 1x1 pad 1) the GEMM writes the
+// interior and the border, where the kernel only sees zeros, is act(bias).
 inline void conv_pointwise(const float* x, const float* w, const float* bias, float* y,
                            const ::esm::ops::detail::ConvGeom& g, Activation act) {
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t P = g.in[0] * g.in[1] * g.in[2];
   const int64_t K = cin_g;
-  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * packed_weights_size(cout_g, K)));
-  detail::pack_groups(Ap, G, cout_g, K, [&](int64_t gg, int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
+  const bool padded = g.pad[0] > 0 || g.pad[1] > 0 || g.pad[2] > 0;
+  const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
   GemmConv c;
   c.N = g.n, c.G = G, c.cout_g = cout_g;
   c.X = x;
   c.x_len = g.n * g.cin * P;
   c.x_block = cin_g * P;
-  c.slice = P, c.row = P;
   c.Y = y;
-  c.OD = 1, c.OH = 1, c.OW = P;
   c.bias = bias;
   c.act = act;
   GemmPhase ph;
@@ -162,61 +163,135 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   ph.koff.resize(static_cast<std::size_t>(K));
   for (int64_t k = 0; k < K; ++k) ph.koff[static_cast<std::size_t>(k)] = k * P;
   ph.A = Ap;
-  ph.a_group_stride = packed_weights_size(cout_g, K);
-  ph.UD = 1, ph.UH = 1, ph.UW = P;
+  ph.a_group_stride = gstride;
+  if (!padded) {  // one flat run of P positions
+    c.slice = P, c.row = P;
+    c.OD = 1, c.OH = 1, c.OW = P;
+    ph.UD = 1, ph.UH = 1, ph.UW = P;
+  } else {  // input grid, placed at offset pad in the output
+    c.slice = g.in[1] * g.in[2], c.row = g.in[2];
+    c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
+    ph.UD = g.in[0], ph.UH = g.in[1], ph.UW = g.in[2];
+    ph.rd = g.pad[0], ph.rh = g.pad[1], ph.rw = g.pad[2];
+  }
   c.phases.push_back(std::move(ph));
-  run_gemm_conv(c);
+  const int64_t nborder = padded ? g.n * g.cout : 0;
+  const int64_t OD = g.out[0], OH = g.out[1], OW = g.out[2];
+  run_gemm_conv(c, G * panels + nborder, [&](int64_t i) {
+    if (i < G * panels) {
+      const int64_t gg = i / panels;
+      pack_panel(Ap + gg * gstride, cout_g, K, i % panels,
+                 [&](int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
+      return;
+    }
+    // Border of output plane (n, co): act(bias).
+    i -= G * panels;
+    const int64_t co = i % g.cout;
+    const float v = apply_activation(act, bias ? bias[co] : 0.0f);
+    float* yp = y + i * OD * OH * OW;
+    for (int64_t od = 0; od < OD; ++od)
+      for (int64_t oh = 0; oh < OH; ++oh) {
+        float* yr = yp + (od * OH + oh) * OW;
+        const bool inside = od >= g.pad[0] && od < g.pad[0] + g.in[0] && oh >= g.pad[1] && oh < g.pad[1] + g.in[1];
+        if (!inside) {
+          std::fill(yr, yr + OW, v);
+        } else {
+          std::fill(yr, yr + g.pad[2], v);
+          std::fill(yr + g.pad[2] + g.in[2], yr + OW, v);
+        }
+      }
+  });
 }
+
+// The phase-split copy is made for at most this many floats at a time
+// (64 MiB): larger problems (L's cost-volume convs: 200 MB) are run in
+// chunks of output slices (3-d: depth, 2-d: rows), each with the input
+// window it needs, so the scratch memory stays bounded.
+constexpr int64_t kMaxPhaseBufferFloats = int64_t(16) << 20;
 
 // Any forward convolution, on the phase-split padded copy of x.
 inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
-                              const ::esm::ops::detail::ConvGeom& g, Activation act) {
+                              const ::esm::ops::detail::ConvGeom& g, Activation act,
+                              int64_t max_buffer_floats = kMaxPhaseBufferFloats) {
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = cin_g * KK;
-  PhaseBuffer b;
-  for (int d = 0; d < 3; ++d) {
-    b.in[d] = g.in[d];
-    b.padl[d] = g.pad[d];
-    b.s[d] = g.stride[d];
-    b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-  }
-  const int64_t plane = b.plane();
-  const int64_t slack = kNR + b.Lc[2] + 64;
   const int64_t planes = g.n * g.cin;
-  float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-  fill_phase_buffer(x, planes, b, buf, slack);
-  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * packed_weights_size(cout_g, K)));
-  detail::pack_groups(Ap, G, cout_g, K, [&](int64_t gg, int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
-  GemmConv c;
-  c.N = g.n, c.G = G, c.cout_g = cout_g;
-  c.X = buf;
-  c.x_len = planes * plane + slack;
-  c.x_block = cin_g * plane;
-  c.slice = b.Lc[1] * b.Lc[2];
-  c.row = b.Lc[2];
-  c.Y = y;
-  c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
-  c.bias = bias;
-  c.act = act;
-  GemmPhase ph;
-  ph.K = K;
-  ph.koff.resize(static_cast<std::size_t>(K));
-  for (int64_t ci = 0; ci < cin_g; ++ci)
-    for (int64_t a = 0; a < g.k[0]; ++a)
-      for (int64_t i = 0; i < g.k[1]; ++i)
-        for (int64_t j = 0; j < g.k[2]; ++j) {
-          const int64_t ta = a * g.dil[0], ti = i * g.dil[1], tj = j * g.dil[2];
-          const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
-          const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
-          const int64_t k = ((ci * g.k[0] + a) * g.k[1] + i) * g.k[2] + j;
-          ph.koff[static_cast<std::size_t>(k)] =
-              ci * plane + (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] + oi * b.Lc[2] + oj;
-        }
-  ph.A = Ap;
-  ph.a_group_stride = packed_weights_size(cout_g, K);
-  ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
-  c.phases.push_back(std::move(ph));
-  run_gemm_conv(c);
+  // Chunking: along depth for 3-d convs, along rows for 2-d ones.
+  const int cd = g.out[0] > 1 ? 0 : 1;
+  const int64_t reach = ((g.k[cd] - 1) * g.dil[cd]) / g.stride[cd] + 1;  // phase rows beyond the chunk's outputs
+  int64_t per_row = planes * g.stride[0] * g.stride[1] * g.stride[2];     // floats per buffer row along cd
+  for (int d = 0; d < 3; ++d)
+    if (d != cd) per_row *= ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+  const int64_t rows_total = g.out[cd];
+  int64_t chunk = std::max<int64_t>(1, max_buffer_floats / std::max<int64_t>(1, per_row) - reach);
+  chunk = std::min(chunk, rows_total);
+  chunk = ceil_div(rows_total, ceil_div(rows_total, chunk));  // equal chunks
+
+  const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
+  for (int64_t o0 = 0; o0 < rows_total; o0 += chunk) {
+    const int64_t n_out = std::min(chunk, rows_total - o0);
+    PhaseBuffer b;
+    for (int d = 0; d < 3; ++d) {
+      b.in[d] = g.in[d];
+      b.padl[d] = g.pad[d];
+      b.s[d] = g.stride[d];
+      b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+    }
+    if (chunk < rows_total) {
+      b.org[cd] = o0 * g.stride[cd];
+      b.Lc[cd] = std::min(n_out + reach, b.Lc[cd] - o0);
+    }
+    const int64_t plane = b.plane();
+    const int64_t slack = kNR + b.Lc[2] + 64;
+    float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
+    std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+    GemmConv c;
+    c.N = g.n, c.G = G, c.cout_g = cout_g;
+    c.X = buf;
+    c.x_len = planes * plane + slack;
+    c.x_block = cin_g * plane;
+    c.slice = b.Lc[1] * b.Lc[2];
+    c.row = b.Lc[2];
+    c.Y = y;
+    c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
+    c.bias = bias;
+    c.act = act;
+    GemmPhase ph;
+    ph.K = K;
+    ph.koff.resize(static_cast<std::size_t>(K));
+    for (int64_t ci = 0; ci < cin_g; ++ci)
+      for (int64_t a = 0; a < g.k[0]; ++a)
+        for (int64_t i = 0; i < g.k[1]; ++i)
+          for (int64_t j = 0; j < g.k[2]; ++j) {
+            const int64_t ta = a * g.dil[0], ti = i * g.dil[1], tj = j * g.dil[2];
+            const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
+            const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
+            const int64_t k = ((ci * g.k[0] + a) * g.k[1] + i) * g.k[2] + j;
+            ph.koff[static_cast<std::size_t>(k)] = ci * plane +
+                                                   (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] +
+                                                   oi * b.Lc[2] + oj;
+          }
+    ph.A = Ap;
+    ph.a_group_stride = gstride;
+    ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
+    if (cd == 0) ph.UD = n_out, ph.rd = o0;
+    else ph.UH = n_out, ph.rh = o0;
+    c.phases.push_back(std::move(ph));
+    // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
+    const int64_t nfill = planes * b.rows_per_channel();
+    const int64_t npack = o0 == 0 ? G * panels : 0;
+    run_gemm_conv(c, nfill + npack, [&](int64_t i) {
+      if (i < nfill) {
+        fill_phase_rows(x, b, buf, i, i + 1);
+        return;
+      }
+      i -= nfill;
+      const int64_t gg = i / panels;
+      pack_panel(Ap + gg * gstride, cout_g, K, i % panels,
+                 [&](int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
+    });
+  }
 }
 
 // Transposed convolution by stride-phase decomposition.
@@ -262,7 +337,7 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
   const int64_t slack = kNR + b.Lc[2] + 64;
   const int64_t planes = g.n * g.cin;
   float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-  fill_phase_buffer(x, planes, b, buf, slack);
+  std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
 
   GemmConv c;
   c.N = g.n, c.G = G, c.cout_g = cout_g;
@@ -288,6 +363,14 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
       }
   float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(std::max<int64_t>(total_pack, 1)));
   int64_t pack_off = 0;
+  struct PackItem {
+    float* dst;  // the group's packed weights
+    int64_t K, T, g, panel;
+    const int64_t* widx;
+  };
+  std::vector<PackItem> items;
+  std::vector<std::vector<int64_t>> widx_all;
+  widx_all.reserve(static_cast<std::size_t>(g.stride[0] * g.stride[1] * g.stride[2]));
   for (int64_t r0 = 0; r0 < g.stride[0]; ++r0)
     for (int64_t r1 = 0; r1 < g.stride[1]; ++r1)
       for (int64_t r2 = 0; r2 < g.stride[2]; ++r2) {
@@ -317,16 +400,26 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
             }
         ph.A = Ap + pack_off;
         ph.a_group_stride = packed_weights_size(cout_g, ph.K);
-        if (ph.K > 0) {
-          detail::pack_groups(Ap + pack_off, G, cout_g, ph.K, [&](int64_t gg, int64_t m, int64_t k) {
-            const int64_t ci = k / T, t = k % T;
-            return w[((gg * cin_g + ci) * cout_g + m) * KK + widx[static_cast<std::size_t>(t)]];
-          });
-        }
+        widx_all.push_back(std::move(widx));
+        if (ph.K > 0 && ph.UD > 0 && ph.UH > 0 && ph.UW > 0)
+          for (int64_t gg = 0; gg < G; ++gg)
+            for (int64_t p = 0; p < ceil_div(cout_g, kMR); ++p)
+              items.push_back(PackItem{Ap + pack_off + gg * ph.a_group_stride, ph.K, T, gg, p, widx_all.back().data()});
         pack_off += G * ph.a_group_stride;
         if (ph.UD > 0 && ph.UH > 0 && ph.UW > 0) c.phases.push_back(std::move(ph));
       }
-  run_gemm_conv(c);
+  const int64_t nfill = planes * b.rows_per_channel();
+  run_gemm_conv(c, nfill + static_cast<int64_t>(items.size()), [&](int64_t i) {
+    if (i < nfill) {
+      fill_phase_rows(x, b, buf, i, i + 1);
+      return;
+    }
+    const PackItem& it = items[static_cast<std::size_t>(i - nfill)];
+    pack_panel(it.dst, cout_g, it.K, it.panel, [&](int64_t m, int64_t k) {
+      const int64_t ci = k / it.T, t = k % it.T;
+      return w[((it.g * cin_g + ci) * cout_g + m) * KK + it.widx[t]];
+    });
+  });
 }
 
 namespace detail {
@@ -412,7 +505,7 @@ inline void conv_depthwise2d(const float* x, const float* w, const float* bias, 
   (void)work;
   PhaseBuffer b1 = b;  // one channel at a time
 #if defined(_OPENMP)
-#pragma omp parallel if (work > 2e5)
+#pragma omp parallel if (work >= kParallelMinMacs)
 #endif
   {
     thread_local Scratch tbuf;

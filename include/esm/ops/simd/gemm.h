@@ -22,8 +22,18 @@
 // Cin*KH rows of ~kNR+KW floats). Bias + activation are applied in
 // registers before the single store of each output (fused epilogue).
 //
-// Threads: OpenMP over tasks = (image, group, phase, output slice, run of q
-// tiles, run of weight panels), dynamically scheduled.
+// The B rows are read in place (packing each tile measured slower); the
+// next tile's output lines are prefetched for writing. Per task the output
+// slices (3-d depth) are the outer loop, then the stride phases, then the q
+// tiles, so a 3-d conv re-reads each input slice from L2 for its KD output
+// slices and a transposed conv its input region for all phases.
+//
+// Threads: one OpenMP region per call: a prep loop (input copy, weight
+// packing), then dynamically scheduled tasks = (image, group, run of q
+// tiles, run of output slices, run of weight panels). Problems under
+// kParallelMinMacs run on the calling thread. Every output element is
+// computed by one task in a fixed order: results do not depend on the
+// number of threads (bit for bit).
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/simd/gemm.h directly"
@@ -42,7 +52,7 @@ namespace simd {
 struct GemmPhase {
   int64_t K = 0;                // reduction length
   std::vector<int64_t> koff;    // [K]: offset of B row k inside an (n, g) input block
-  const float* A = nullptr;     // packed weights of group 0 (see pack_weights)
+  const float* A = nullptr;     // packed weights of group 0 (see pack_panel)
   int64_t a_group_stride = 0;   // floats between the packed weights of consecutive groups
   int64_t UD = 1, UH = 1, UW = 1;  // output grid of the phase
   int64_t rd = 0, rh = 0, rw = 0;  // y position = stride * u + r per dim
@@ -69,19 +79,17 @@ inline int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 // Floats of packed weights for an M x K matrix.
 inline int64_t packed_weights_size(int64_t M, int64_t K) { return ceil_div(M, kMR) * kMR * std::max<int64_t>(K, 1); }
 
-// Packs A[m][k] = a(m, k) (m < M, k < K) into panels of kMR rows, k-major
-// inside a panel: out[(p*K + k)*kMR + r] = A[p*kMR + r][k], zero rows past M.
+// Packs panel p of A[m][k] = a(m, k) (m < M, k < K): panels of kMR rows,
+// k-major inside a panel: out[(p*K + k)*kMR + r] = A[p*kMR + r][k], zero
+// rows past M. All panels: packed_weights_size(M, K) floats.
 template <typename F>
-inline void pack_weights(float* out, int64_t M, int64_t K, F&& a) {
-  const int64_t panels = ceil_div(M, kMR);
-  for (int64_t p = 0; p < panels; ++p) {
-    float* o = out + p * K * kMR;
-    for (int64_t k = 0; k < K; ++k)
-      for (int r = 0; r < kMR; ++r) {
-        const int64_t m = p * kMR + r;
-        o[k * kMR + r] = m < M ? a(m, k) : 0.0f;
-      }
-  }
+inline void pack_panel(float* out, int64_t M, int64_t K, int64_t p, F&& a) {
+  float* o = out + p * K * kMR;
+  for (int64_t k = 0; k < K; ++k)
+    for (int r = 0; r < kMR; ++r) {
+      const int64_t m = p * kMR + r;
+      o[k * kMR + r] = m < M ? a(m, k) : 0.0f;
+    }
 }
 
 namespace detail {
@@ -92,24 +100,60 @@ struct TileSeg {
   int64_t ypos;
 };
 
+// K-loop unrolling of the micro-kernel (4 measured best on AVX-512: +5% over 2).
+#ifndef ESM_KUNROLL
+#define ESM_KUNROLL 4
+#endif
+#define ESM_PRAGMA_(x) _Pragma(#x)
+#if defined(__GNUC__) && !defined(__clang__)
+#define ESM_GCC_UNROLL(n) ESM_PRAGMA_(GCC unroll n)
+#else
+#define ESM_GCC_UNROLL(n)
+#endif
+
+// One k step: c[r][v] += A[k*kMR + r] * b[v*kW + lane].
+template <int R>
+ESM_ALWAYS_INLINE void tile_step(const float* ESM_RESTRICT a, const float* ESM_RESTRICT b, vf (&c)[R][kNV]) {
+  vf bv[kNV];
+  for (int v = 0; v < kNV; ++v) bv[v] = vload(b + v * kW);
+  for (int r = 0; r < R; ++r) {
+    const vf ar = vset(a[r]);
+    for (int v = 0; v < kNV; ++v) c[r][v] = vfma(ar, bv[v], c[r][v]);
+  }
+}
+
 // acc[r][v] = sum_k A[k*kMR + r] * B[koff[k] + v*kW + lane]
+// (koff == nullptr: B is packed, row k at B + k*kNR).
+// Panels of few rows (R*kNV < 8 accumulators: cout 1..2, e.g. ESM's
+// 16->1 tails and 32->1 deconvs) would be bound by the FMA latency, so they
+// keep U interleaved accumulator sets over k (k mod U), summed at the end.
 template <int R>
 ESM_ALWAYS_INLINE void tile_accumulate(int64_t K, const float* ESM_RESTRICT A, const float* ESM_RESTRICT B,
                                        const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV]) {
+  constexpr int U = R * kNV >= 8 ? 1 : (8 + R * kNV - 1) / (R * kNV);
   for (int r = 0; r < R; ++r)
     for (int v = 0; v < kNV; ++v) c[r][v] = vzero();
-#if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC unroll 2
-#endif
-  for (int64_t k = 0; k < K; ++k) {
-    const float* b = B + koff[k];
-    vf bv[kNV];
-    for (int v = 0; v < kNV; ++v) bv[v] = vload(b + v * kW);
-    const float* a = A + k * kMR;
-    for (int r = 0; r < R; ++r) {
-      const vf ar = vset(a[r]);
-      for (int v = 0; v < kNV; ++v) c[r][v] = vfma(ar, bv[v], c[r][v]);
+  if constexpr (U == 1) {
+    if (koff) {
+      ESM_GCC_UNROLL(ESM_KUNROLL)
+      for (int64_t k = 0; k < K; ++k) tile_step<R>(A + k * kMR, B + koff[k], c);
+    } else {
+      ESM_GCC_UNROLL(ESM_KUNROLL)
+      for (int64_t k = 0; k < K; ++k) tile_step<R>(A + k * kMR, B + k * kNR, c);
     }
+  } else {
+    vf cu[U][R][kNV];
+    for (int u = 0; u < U; ++u)
+      for (int r = 0; r < R; ++r)
+        for (int v = 0; v < kNV; ++v) cu[u][r][v] = vzero();
+    int64_t k = 0;
+    for (; k + U <= K; k += U)
+      for (int u = 0; u < U; ++u)
+        tile_step<R>(A + (k + u) * kMR, koff ? B + koff[k + u] : B + (k + u) * kNR, cu[u]);
+    for (; k < K; ++k) tile_step<R>(A + k * kMR, koff ? B + koff[k] : B + k * kNR, cu[0]);
+    for (int u = 0; u < U; ++u)
+      for (int r = 0; r < R; ++r)
+        for (int v = 0; v < kNV; ++v) c[r][v] = vadd(c[r][v], cu[u][r][v]);
   }
 }
 
@@ -131,6 +175,11 @@ struct TileStore {
       for (int r = 0; r < R; ++r) {
         const vf b = vset(bias ? bias[r] : 0.0f);
         for (int v = 0; v < kNV; ++v) vstore(y0 + r * ldy + v * kW, act_v<A>(vadd(c[r][v], b)));
+#if defined(__GNUC__) || defined(__clang__)
+        // The next tile's output lines (the same rows, kNR further): large
+        // outputs are write-allocate misses, which this overlaps with compute.
+        for (int v = 0; v < kNV; ++v) __builtin_prefetch(y0 + r * ldy + kNR + v * kW, 1, 3);
+#endif
       }
       return;
     }
@@ -180,118 +229,144 @@ inline void run_tile_rows(int rows, int64_t K, const float* A, const float* B, c
 }
 
 struct GemmTask {
-  int64_t n, g, ph, ud, t0, t1, p0, p1;
+  int64_t n, g, u0, u1, t0, t1, p0, p1;
 };
 
 }  // namespace detail
 
-// Runs the problem with OpenMP. Every output position of every phase is
+// Convolutions below this many multiply-accumulates run on the calling
+// thread only: a parallel region costs a few microseconds on an idle
+// machine but up to a scheduler time slice when the cores are shared.
+constexpr double kParallelMinMacs = 2e6;
+
+// Runs the problem with OpenMP, in one parallel region: first prep(i) for
+// i < nprep (input copies, weight packing; statically scheduled, then a
+// barrier), then the GEMM tasks. Every output position of every phase is
 // written exactly once.
-inline void run_gemm_conv(const GemmConv& c) {
+template <typename Prep>
+inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   using detail::GemmTask;
   const int64_t panels = ceil_div(c.cout_g, kMR);
   const int nt = num_threads();
-  // Count q tiles.
-  int64_t total_tiles = 0;
+  // Tasks: (image, group, run of q tiles, run of output slices, run of
+  // weight panels). Inside a task the slices are the outer loop, then the
+  // phases, then the q tiles: a 3-d conv's input slices (each used by KD
+  // consecutive output slices) and a transposed conv's input region (used
+  // by every stride phase) are re-read from L2, not from memory.
+  int64_t tiles_max = 0, ud_max = 0;  // over the phases
   double macs = 0;
-  for (const GemmPhase& P : c.phases) {
+  std::vector<int64_t> tiles_of(c.phases.size(), 0), koff_max(c.phases.size(), 0);
+  for (std::size_t i = 0; i < c.phases.size(); ++i) {
+    const GemmPhase& P = c.phases[i];
+    for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
-    total_tiles += c.N * c.G * P.UD * ceil_div(qlen, kNR);
+    tiles_of[i] = ceil_div(qlen, kNR);
+    tiles_max = std::max(tiles_max, tiles_of[i]);
+    ud_max = std::max(ud_max, P.UD);
     macs += double(c.N * c.G * P.UD) * double(qlen) * double(c.cout_g) * double(std::max<int64_t>(P.K, 1));
   }
-  if (total_tiles == 0) return;
+  if (tiles_max == 0) return;  // no output: nothing to prepare either
   const int64_t target = 12 * int64_t(nt);
-  const int64_t tpc = std::max<int64_t>(1, std::min<int64_t>(64, total_tiles / std::max<int64_t>(1, target)));
-  const int64_t qtasks = ceil_div(total_tiles, tpc);
+  const int64_t tiles_all = c.N * c.G * tiles_max;
+  const int64_t tpc = std::max<int64_t>(1, std::min<int64_t>(16, tiles_all / target));
+  const int64_t qtasks = c.N * c.G * ceil_div(tiles_max, tpc);
+  const int64_t udsplit = qtasks < target ? std::min<int64_t>(ud_max, ceil_div(target, qtasks)) : 1;
+  const int64_t udc = ceil_div(ud_max, udsplit);
   int64_t msplit = 1;
-  if (qtasks < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks));
+  if (qtasks * udsplit < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks * udsplit));
   const int64_t ppc = ceil_div(panels, msplit);
   std::vector<GemmTask> tasks;
-  tasks.reserve(static_cast<std::size_t>(qtasks * msplit + 16));
-  for (int64_t ph = 0; ph < static_cast<int64_t>(c.phases.size()); ++ph) {
-    const GemmPhase& P = c.phases[static_cast<std::size_t>(ph)];
-    if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
-    const int64_t qlen = (P.UH - 1) * c.row + P.UW;
-    const int64_t tiles = ceil_div(qlen, kNR);
-    for (int64_t n = 0; n < c.N; ++n)
-      for (int64_t g = 0; g < c.G; ++g)
-        for (int64_t ud = 0; ud < P.UD; ++ud)
-          for (int64_t t0 = 0; t0 < tiles; t0 += tpc)
-            for (int64_t p0 = 0; p0 < panels; p0 += ppc)
-              tasks.push_back(GemmTask{n, g, ph, ud, t0, std::min(tiles, t0 + tpc), p0, std::min(panels, p0 + ppc)});
-  }
-  std::vector<int64_t> koff_max(c.phases.size(), 0);
-  for (std::size_t i = 0; i < c.phases.size(); ++i)
-    for (int64_t o : c.phases[i].koff) koff_max[i] = std::max(koff_max[i], o);
+  tasks.reserve(static_cast<std::size_t>(qtasks * udsplit * msplit + 16));
+  for (int64_t n = 0; n < c.N; ++n)
+    for (int64_t g = 0; g < c.G; ++g)
+      for (int64_t t0 = 0; t0 < tiles_max; t0 += tpc)
+        for (int64_t u0 = 0; u0 < ud_max; u0 += udc)
+          for (int64_t p0 = 0; p0 < panels; p0 += ppc)
+            tasks.push_back(GemmTask{n, g, u0, std::min(ud_max, u0 + udc), t0, std::min(tiles_max, t0 + tpc), p0,
+                                     std::min(panels, p0 + ppc)});
   const int64_t ntasks = static_cast<int64_t>(tasks.size());
+  const int64_t nphases = static_cast<int64_t>(c.phases.size());
   const int64_t ldy = c.OD * c.OH * c.OW;
   const int64_t cout = c.G * c.cout_g;
-  (void)macs;
+  const bool parallel = macs >= kParallelMinMacs && nt > 1;
+  (void)parallel;
 #if defined(_OPENMP)
-#pragma omp parallel if (macs > 2e5 && nt > 1)
+#pragma omp parallel if (parallel)
 #endif
   {
-    std::vector<float> tail;      // packed B of a tile that would read past x_len
-    std::vector<int64_t> tail_off;
+#if defined(_OPENMP)
+#pragma omp for schedule(static)
+#endif
+    for (int64_t i = 0; i < nprep; ++i) prep(i);
+    thread_local Scratch packed;  // this thread's copy of a tail tile
     detail::TileSeg seg[kNR + 1];
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1)
 #endif
     for (int64_t ti = 0; ti < ntasks; ++ti) {
       const GemmTask& T = tasks[static_cast<std::size_t>(ti)];
-      const GemmPhase& P = c.phases[static_cast<std::size_t>(T.ph)];
-      const int64_t qlen = (P.UH - 1) * c.row + P.UW;
-      const int64_t xoff = (T.n * c.G + T.g) * c.x_block + T.ud * c.slice;
-      const float* B0 = c.X + xoff;
-      const float* Ag = P.A + T.g * P.a_group_stride;
       float* yimg = c.Y + (T.n * cout + T.g * c.cout_g) * ldy;
       const float* bias_g = c.bias ? c.bias + T.g * c.cout_g : nullptr;
-      const int64_t ybase_d = (c.sd * T.ud + P.rd) * c.OH;
-      for (int64_t t = T.t0; t < T.t1; ++t) {
-        const int64_t q0 = t * kNR;
-        const int64_t qend = std::min(q0 + kNR, qlen);
-        // Output runs of this tile.
-        int nseg = 0;
-        for (int64_t q = q0; q < qend;) {
-          const int64_t uh = q / c.row, uw = q - uh * c.row;
-          if (uw >= P.UW) {
-            q = (uh + 1) * c.row;
-            continue;
+      for (int64_t ud = T.u0; ud < T.u1; ++ud) {
+        const int64_t xoff = (T.n * c.G + T.g) * c.x_block + ud * c.slice;
+        const float* B0 = c.X + xoff;
+        for (int64_t ph = 0; ph < nphases; ++ph) {
+          const GemmPhase& P = c.phases[static_cast<std::size_t>(ph)];
+          if (ud >= P.UD || P.UH <= 0 || P.UW <= 0) continue;
+          const int64_t qlen = (P.UH - 1) * c.row + P.UW;
+          const float* Ag = P.A + T.g * P.a_group_stride;
+          const int64_t ybase_d = (c.sd * ud + P.rd) * c.OH;
+          const int64_t t_end = std::min(T.t1, tiles_of[static_cast<std::size_t>(ph)]);
+          for (int64_t t = T.t0; t < t_end; ++t) {
+            const int64_t q0 = t * kNR;
+            const int64_t qend = std::min(q0 + kNR, qlen);
+            // Output runs of this tile.
+            int nseg = 0;
+            for (int64_t q = q0; q < qend;) {
+              const int64_t uh = q / c.row, uw = q - uh * c.row;
+              if (uw >= P.UW) {
+                q = (uh + 1) * c.row;
+                continue;
+              }
+              const int64_t len = std::min(P.UW - uw, qend - q);
+              seg[nseg].c0 = static_cast<int>(q - q0);
+              seg[nseg].len = static_cast<int>(len);
+              seg[nseg].ypos = (ybase_d + c.sh * uh + P.rh) * c.OW + c.sw * uw + P.rw;
+              ++nseg;
+              q += len;
+            }
+            if (nseg == 0) continue;
+            const bool direct = nseg == 1 && seg[0].len == kNR && c.sw == 1;
+            // B rows are read in place (measured faster than packing each
+            // tile: one tile's rows stay in L1/L2 for all weight panels); a
+            // tile that would read past the end of the buffer is copied.
+            const float* Bt = B0 + q0;
+            const int64_t* ko = P.koff.data();
+            if (P.K > 0 && xoff + q0 + koff_max[static_cast<std::size_t>(ph)] + kNR > c.x_len) {
+              float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
+              for (int64_t k = 0; k < P.K; ++k) {
+                const int64_t start = xoff + q0 + P.koff[static_cast<std::size_t>(k)];
+                const int64_t avail = std::max<int64_t>(0, std::min<int64_t>(kNR, c.x_len - start));
+                for (int64_t i = 0; i < kNR; ++i) bp[k * kNR + i] = i < avail ? c.X[start + i] : 0.0f;
+              }
+              Bt = bp;
+              ko = nullptr;  // packed: row k at bp + k*kNR
+            }
+            for (int64_t p = T.p0; p < T.p1; ++p) {
+              const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
+              detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr,
+                                    c.act, yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
+            }
           }
-          const int64_t len = std::min(P.UW - uw, qend - q);
-          seg[nseg].c0 = static_cast<int>(q - q0);
-          seg[nseg].len = static_cast<int>(len);
-          seg[nseg].ypos = (ybase_d + c.sh * uh + P.rh) * c.OW + c.sw * uw + P.rw;
-          ++nseg;
-          q += len;
-        }
-        if (nseg == 0) continue;
-        const bool direct = nseg == 1 && seg[0].len == kNR && c.sw == 1;
-        // B source: the buffer, or a zero-padded copy when the tile would read past its end.
-        const float* Bt = B0 + q0;
-        const int64_t* ko = P.koff.data();
-        if (P.K > 0 && xoff + q0 + koff_max[static_cast<std::size_t>(T.ph)] + kNR > c.x_len) {
-          tail.assign(static_cast<std::size_t>(P.K * kNR), 0.0f);
-          tail_off.resize(static_cast<std::size_t>(P.K));
-          for (int64_t k = 0; k < P.K; ++k) {
-            const int64_t start = xoff + q0 + P.koff[static_cast<std::size_t>(k)];
-            const int64_t avail = std::max<int64_t>(0, std::min<int64_t>(kNR, c.x_len - start));
-            if (avail > 0)
-              std::memcpy(tail.data() + k * kNR, c.X + start, sizeof(float) * static_cast<std::size_t>(avail));
-            tail_off[static_cast<std::size_t>(k)] = k * kNR;
-          }
-          Bt = tail.data();
-          ko = tail_off.data();
-        }
-        for (int64_t p = T.p0; p < T.p1; ++p) {
-          const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
-          detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr, c.act,
-                                yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
         }
       }
     }
   }
+}
+
+inline void run_gemm_conv(const GemmConv& c) {
+  run_gemm_conv(c, 0, [](int64_t) {});
 }
 
 // C[M x N] = act(bias[m] + A[M x K] * B[K x N]), all row-major with leading
@@ -302,7 +377,6 @@ inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64
   if (M <= 0 || N <= 0) return;
   thread_local Scratch pack;
   float* Ap = pack.get(static_cast<std::size_t>(packed_weights_size(M, K)));
-  pack_weights(Ap, M, K, [&](int64_t m, int64_t k) { return A[m * lda + k]; });
   GemmConv c;
   c.N = 1, c.G = 1, c.cout_g = M;
   c.X = B;
@@ -320,7 +394,9 @@ inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64
   P.A = Ap;
   P.UW = N;
   c.phases.push_back(std::move(P));
-  run_gemm_conv(c);
+  run_gemm_conv(c, ceil_div(M, kMR), [&](int64_t p) {
+    pack_panel(Ap, M, K, p, [&](int64_t m, int64_t k) { return A[m * lda + k]; });
+  });
 }
 
 }  // namespace simd

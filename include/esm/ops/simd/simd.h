@@ -29,7 +29,19 @@
 #include <new>
 
 #if defined(ESM_HAVE_XSIMD)
+// GCC 12 reports -Wuninitialized false positives inside its own AVX-512
+// intrinsic headers (the `__m512 __Y = __Y;` idiom of _mm512_undefined_ps,
+// GCC bug 105593) once xsimd's math is inlined; the state of these lines is
+// fixed where the intrinsic headers are first included, i.e. here.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 #include <xsimd/xsimd.hpp>
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
 #endif
 
 #if defined(__GNUC__) || defined(__clang__)
@@ -158,25 +170,28 @@ ESM_ALWAYS_INLINE void with_activation(Activation a, F&& f) {
   }
 }
 
-// y[i] = act(y[i]) for i < n, vectorised (used by tests and odd tails).
+namespace detail {
+struct ActInplace {
+  float* y;
+  int64_t n;
+  template <Activation A>
+  void operator()() const {
+    int64_t i = 0;
+    for (; i + kW <= n; i += kW) vstore(y + i, act_v<A>(vload(y + i)));
+    if (i < n) {
+      alignas(64) float t[kW] = {};
+      for (int64_t j = i; j < n; ++j) t[j - i] = y[j];
+      vstore(t, act_v<A>(vload(t)));
+      for (int64_t j = i; j < n; ++j) y[j] = t[j - i];
+    }
+  }
+};
+}  // namespace detail
+
+// y[i] = act(y[i]) for i < n, vectorised (the same epilogue the fast convs use).
 inline void activation_inplace(float* y, int64_t n, Activation a) {
   if (a == Activation::None) return;
-  struct F {
-    float* y;
-    int64_t n;
-    template <Activation A>
-    void operator()() const {
-      int64_t i = 0;
-      for (; i + kW <= n; i += kW) vstore(y + i, act_v<A>(vload(y + i)));
-      if (i < n) {
-        alignas(64) float t[kW] = {};
-        for (int64_t j = i; j < n; ++j) t[j - i] = y[j];
-        vstore(t, act_v<A>(vload(t)));
-        for (int64_t j = i; j < n; ++j) y[j] = t[j - i];
-      }
-    }
-  };
-  with_activation(a, F{y, n});
+  with_activation(a, detail::ActInplace{y, n});
 }
 
 // A grow-only, 64-byte aligned float scratch area. Contents are not kept

@@ -1,0 +1,343 @@
+// esm ops: the convolution dispatcher (path policy, path reporting, tracing).
+//
+// ops::conv2d / conv_transpose2d / conv3d / conv_transpose3d (the dispatch
+// entry points the model calls) validate their arguments exactly as the
+// reference paths do and then run the path chosen here.
+//
+// Path policy (which implementation runs):
+//   PathPolicy::Auto            the fastest path that supports the parameters (default)
+//   PathPolicy::ForceReference  always the scalar reference path (*_ref, the specification)
+//   PathPolicy::ForceFast       always a fast path; throws esm::Error(Unsupported) if none
+//                               supports the parameters (today every valid parameter set
+//                               has one, so ForceFast == Auto)
+// The effective policy of a call is the calling thread's override when one is
+// active (ScopedPathPolicy), else the process-wide default (set_path_policy;
+// initially read once from the environment variable ESM_CONV_PATH = "auto",
+// "ref"/"reference" or "fast"; anything else or unset: Auto).
+//
+// Paths (ConvPath) and what they handle:
+//   Reference        the *_ref loop (double accumulation)
+//   Pointwise        conv2d/conv3d, every kernel dim 1, stride 1 (any padding; groups): GEMM on x
+//                    as is, the padded border (zeros in, so act(bias) out) written directly
+//   Gemm             any other conv2d/conv3d (any kernel, stride, padding, dilation, groups)
+//                    except 2-d depthwise: implicit GEMM on a padded, stride-phase-split copy
+//   Depthwise        conv2d with groups == Cin == Cout: direct SIMD kernel
+//   TransposedPhase  every conv_transpose2d/3d: sub-pixel (stride phase) decomposition into
+//                    stride-1 implicit GEMMs
+// Fast paths accumulate in float32 (FMA) in a different order than the
+// reference (double): results agree to ~1e-6 relative of the accumulated
+// magnitude; see tests/test_ops_fast.cpp for the stated tolerance.
+//
+// Reporting which path ran:
+//   last_conv_path(op)          path of the calling thread's last call of `op` (None before any)
+//   conv_path_count(op, path)   process-wide number of calls of `op` that ran `path`
+//   reset_conv_path_counts()
+//   set_conv_trace(fn, user)    fn(user, info) after every dispatched conv (any thread), with
+//                               shapes, parameters, path and wall time; nullptr switches it off.
+//                               Set it while no conv runs.
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/dispatch.h directly"
+#endif
+
+#include <atomic>
+#include <chrono>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+
+namespace esm {
+namespace ops {
+
+enum class PathPolicy : uint8_t { Auto = 0, ForceReference, ForceFast };
+enum class ConvOp : uint8_t { Conv2d = 0, ConvTranspose2d, Conv3d, ConvTranspose3d };
+enum class ConvPath : uint8_t { None = 0, Reference, Pointwise, Gemm, Depthwise, TransposedPhase };
+constexpr int kNumConvOps = 4;
+constexpr int kNumConvPaths = 6;
+
+inline const char* path_policy_name(PathPolicy p) {
+  switch (p) {
+    case PathPolicy::Auto: return "auto";
+    case PathPolicy::ForceReference: return "reference";
+    case PathPolicy::ForceFast: return "fast";
+  }
+  return "?";
+}
+inline const char* conv_op_name(ConvOp op) {
+  switch (op) {
+    case ConvOp::Conv2d: return "conv2d";
+    case ConvOp::ConvTranspose2d: return "conv_transpose2d";
+    case ConvOp::Conv3d: return "conv3d";
+    case ConvOp::ConvTranspose3d: return "conv_transpose3d";
+  }
+  return "?";
+}
+inline const char* conv_path_name(ConvPath p) {
+  switch (p) {
+    case ConvPath::None: return "none";
+    case ConvPath::Reference: return "reference";
+    case ConvPath::Pointwise: return "pointwise";
+    case ConvPath::Gemm: return "gemm";
+    case ConvPath::Depthwise: return "depthwise";
+    case ConvPath::TransposedPhase: return "transposed-phase";
+  }
+  return "?";
+}
+
+// What a trace callback receives. Spatial arrays are (d, h, w); 2-d convs
+// have d = 1 (kernel 1, stride 1, pad 0, dilation 1, output_pad 0).
+struct ConvCallInfo {
+  ConvOp op = ConvOp::Conv2d;
+  ConvPath path = ConvPath::None;
+  Shape x, w, y;
+  int stride[3] = {1, 1, 1}, pad[3] = {0, 0, 0}, dilation[3] = {1, 1, 1}, output_pad[3] = {0, 0, 0};
+  int groups = 1;
+  Activation act = Activation::None;
+  bool has_bias = false;
+  double seconds = 0;  // wall time of the op itself
+  int64_t macs = 0;    // multiply-accumulates the op performs (dense count, as the reference)
+};
+using ConvTraceFn = void (*)(void* user, const ConvCallInfo& info);
+
+namespace detail {
+
+struct DispatchState {
+  std::atomic<int> policy{-1};  // -1: not yet read from the environment
+  std::atomic<uint64_t> counts[kNumConvOps][kNumConvPaths];
+  std::atomic<ConvTraceFn> trace{nullptr};
+  std::atomic<void*> trace_user{nullptr};
+  DispatchState() {
+    for (auto& row : counts)
+      for (auto& c : row) c.store(0);
+  }
+};
+inline DispatchState& dispatch_state() {
+  static DispatchState s;
+  return s;
+}
+inline int& thread_policy_override() {  // -1: none
+  thread_local int p = -1;
+  return p;
+}
+inline ConvPath* thread_last_paths() {
+  thread_local ConvPath last[kNumConvOps] = {ConvPath::None, ConvPath::None, ConvPath::None, ConvPath::None};
+  return last;
+}
+inline PathPolicy policy_from_env() {
+  const char* e = std::getenv("ESM_CONV_PATH");
+  if (!e) return PathPolicy::Auto;
+  if (std::strcmp(e, "ref") == 0 || std::strcmp(e, "reference") == 0) return PathPolicy::ForceReference;
+  if (std::strcmp(e, "fast") == 0) return PathPolicy::ForceFast;
+  return PathPolicy::Auto;
+}
+
+}  // namespace detail
+
+// Process-wide default policy.
+inline void set_path_policy(PathPolicy p) { detail::dispatch_state().policy.store(int(p)); }
+inline PathPolicy default_path_policy() {
+  auto& st = detail::dispatch_state().policy;
+  int v = st.load();
+  if (v < 0) {
+    int expected = -1;
+    st.compare_exchange_strong(expected, int(detail::policy_from_env()));
+    v = st.load();
+  }
+  return PathPolicy(v);
+}
+// The policy a call on this thread uses now.
+inline PathPolicy path_policy() {
+  const int o = detail::thread_policy_override();
+  return o >= 0 ? PathPolicy(o) : default_path_policy();
+}
+
+// Overrides the policy on the calling thread for the lifetime of the object (nests).
+class ScopedPathPolicy {
+ public:
+  explicit ScopedPathPolicy(PathPolicy p) : saved_(detail::thread_policy_override()) {
+    detail::thread_policy_override() = int(p);
+  }
+  ~ScopedPathPolicy() { detail::thread_policy_override() = saved_; }
+  ScopedPathPolicy(const ScopedPathPolicy&) = delete;
+  ScopedPathPolicy& operator=(const ScopedPathPolicy&) = delete;
+
+ private:
+  int saved_;
+};
+
+inline ConvPath last_conv_path(ConvOp op) { return detail::thread_last_paths()[int(op)]; }
+inline uint64_t conv_path_count(ConvOp op, ConvPath p) {
+  return detail::dispatch_state().counts[int(op)][int(p)].load();
+}
+inline void reset_conv_path_counts() {
+  for (auto& row : detail::dispatch_state().counts)
+    for (auto& c : row) c.store(0);
+}
+inline void set_conv_trace(ConvTraceFn fn, void* user = nullptr) {
+  detail::dispatch_state().trace_user.store(user);
+  detail::dispatch_state().trace.store(fn);
+}
+
+// The fast path the dispatcher runs for a (validated) geometry; None when no
+// fast path supports it.
+inline ConvPath fast_conv_path(ConvOp op, const detail::ConvGeom& g) {
+  if (op == ConvOp::ConvTranspose2d || op == ConvOp::ConvTranspose3d) return ConvPath::TransposedPhase;
+  const bool two_d = g.k[0] == 1 && g.in[0] == 1 && g.out[0] == 1;
+  if (op == ConvOp::Conv2d && two_d && g.groups == g.cin && g.cout == g.cin) return ConvPath::Depthwise;
+  bool pointwise = true;
+  for (int d = 0; d < 3; ++d)
+    if (g.k[d] != 1 || g.stride[d] != 1) pointwise = false;
+  return pointwise ? ConvPath::Pointwise : ConvPath::Gemm;
+}
+
+// The path a call with these parameters takes under `policy`.
+inline ConvPath select_conv_path(ConvOp op, const detail::ConvGeom& g, PathPolicy policy) {
+  if (policy == PathPolicy::ForceReference) return ConvPath::Reference;
+  const ConvPath f = fast_conv_path(op, g);
+  if (f == ConvPath::None) {
+    ESM_REQUIRE(policy != PathPolicy::ForceFast, ErrorCode::Unsupported, conv_op_name(op),
+                ": no fast path supports these parameters (path policy ForceFast)");
+    return ConvPath::Reference;
+  }
+  return f;
+}
+
+namespace detail {
+
+inline int64_t conv_macs(ConvOp op, const ConvGeom& g) {
+  const int64_t kk = g.k[0] * g.k[1] * g.k[2];
+  const bool tr = op == ConvOp::ConvTranspose2d || op == ConvOp::ConvTranspose3d;
+  if (tr) return g.n * g.cin * g.in[0] * g.in[1] * g.in[2] * (g.cout / g.groups) * kk;
+  return g.n * g.cout * g.out[0] * g.out[1] * g.out[2] * (g.cin / g.groups) * kk;
+}
+
+inline void run_fast_conv(ConvPath path, const float* x, const float* w, const float* b, float* y, const ConvGeom& g,
+                          Activation act) {
+  switch (path) {
+    case ConvPath::Pointwise: simd::conv_pointwise(x, w, b, y, g, act); break;
+    case ConvPath::Gemm: simd::conv_forward_gemm(x, w, b, y, g, act); break;
+    case ConvPath::Depthwise: simd::conv_depthwise2d(x, w, b, y, g, act); break;
+    case ConvPath::TransposedPhase: simd::conv_transpose_phase(x, w, b, y, g, act); break;
+    default: ESM_CHECK(false);
+  }
+}
+
+// Shared tail of the four dispatchers: geometry validated, y checked.
+template <typename RefFn>
+inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
+                          const ConvGeom& g, Activation act, const int* out_pad, RefFn&& ref) {
+  const ConvPath path = select_conv_path(op, g, path_policy());
+  const ConvTraceFn trace = dispatch_state().trace.load();
+  std::chrono::steady_clock::time_point t0;
+  if (trace) t0 = std::chrono::steady_clock::now();
+  if (path == ConvPath::Reference) {
+    ref();
+  } else if (y.numel() > 0) {
+    run_fast_conv(path, x.data<float>(), w.data<float>(), bias ? bias->data<float>() : nullptr, y.data<float>(), g,
+                  act);
+  }
+  thread_last_paths()[int(op)] = path;
+  dispatch_state().counts[int(op)][int(path)].fetch_add(1, std::memory_order_relaxed);
+  if (trace) {
+    ConvCallInfo info;
+    info.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    info.op = op;
+    info.path = path;
+    info.x = x.shape();
+    info.w = w.shape();
+    info.y = y.shape();
+    for (int d = 0; d < 3; ++d) {
+      info.stride[d] = int(g.stride[d]);
+      info.pad[d] = int(g.pad[d]);
+      info.dilation[d] = int(g.dil[d]);
+      info.output_pad[d] = out_pad ? out_pad[d] : 0;
+    }
+    info.groups = int(g.groups);
+    info.act = act;
+    info.has_bias = bias != nullptr;
+    info.macs = conv_macs(op, g);
+    trace(dispatch_state().trace_user.load(), info);
+  }
+}
+
+inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p) {
+  const char* op = "conv2d";
+  require_f32(x, 4, op, "x");
+  require_f32(w, 4, op, "weight");
+  const Shape out = conv2d_output_shape(x.shape(), w.shape(), p);
+  conv_check_bias(bias, w.dim(0), op);
+  require_out(y, out, op);
+  ConvGeom g;
+  g.n = x.dim(0), g.cin = x.dim(1), g.cout = w.dim(0), g.groups = p.groups;
+  g.in[1] = x.dim(2), g.in[2] = x.dim(3);
+  g.out[1] = out[2], g.out[2] = out[3];
+  g.k[1] = w.dim(2), g.k[2] = w.dim(3);
+  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  dispatch_conv(ConvOp::Conv2d, x, w, bias, y, g, p.act, nullptr, [&] { conv2d_ref(x, w, bias, y, p); });
+}
+
+inline void conv_transpose2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
+                                      const ConvTranspose2dParams& p) {
+  const char* op = "conv_transpose2d";
+  require_f32(x, 4, op, "x");
+  require_f32(w, 4, op, "weight");
+  const Shape out = conv_transpose2d_output_shape(x.shape(), w.shape(), p);
+  conv_check_bias(bias, out[1], op);
+  require_out(y, out, op);
+  ConvGeom g;
+  g.n = x.dim(0), g.cin = x.dim(1), g.cout = out[1], g.groups = p.groups;
+  g.in[1] = x.dim(2), g.in[2] = x.dim(3);
+  g.out[1] = out[2], g.out[2] = out[3];
+  g.k[1] = w.dim(2), g.k[2] = w.dim(3);
+  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const int opad[3] = {0, p.output_pad_h, p.output_pad_w};
+  dispatch_conv(ConvOp::ConvTranspose2d, x, w, bias, y, g, p.act, opad,
+                [&] { conv_transpose2d_ref(x, w, bias, y, p); });
+}
+
+inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p) {
+  const char* op = "conv3d";
+  require_f32(x, 5, op, "x");
+  require_f32(w, 5, op, "weight");
+  const Shape out = conv3d_output_shape(x.shape(), w.shape(), p);
+  conv_check_bias(bias, w.dim(0), op);
+  require_out(y, out, op);
+  ConvGeom g;
+  g.n = x.dim(0), g.cin = x.dim(1), g.cout = w.dim(0), g.groups = p.groups;
+  g.in[0] = x.dim(2), g.in[1] = x.dim(3), g.in[2] = x.dim(4);
+  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
+  g.k[0] = w.dim(2), g.k[1] = w.dim(3), g.k[2] = w.dim(4);
+  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  dispatch_conv(ConvOp::Conv3d, x, w, bias, y, g, p.act, nullptr, [&] { conv3d_ref(x, w, bias, y, p); });
+}
+
+inline void conv_transpose3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
+                                      const ConvTranspose3dParams& p) {
+  const char* op = "conv_transpose3d";
+  require_f32(x, 5, op, "x");
+  require_f32(w, 5, op, "weight");
+  const Shape out = conv_transpose3d_output_shape(x.shape(), w.shape(), p);
+  conv_check_bias(bias, out[1], op);
+  require_out(y, out, op);
+  ConvGeom g;
+  g.n = x.dim(0), g.cin = x.dim(1), g.cout = out[1], g.groups = p.groups;
+  g.in[0] = x.dim(2), g.in[1] = x.dim(3), g.in[2] = x.dim(4);
+  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
+  g.k[0] = w.dim(2), g.k[1] = w.dim(3), g.k[2] = w.dim(4);
+  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const int opad[3] = {p.output_pad_d, p.output_pad_h, p.output_pad_w};
+  dispatch_conv(ConvOp::ConvTranspose3d, x, w, bias, y, g, p.act, opad,
+                [&] { conv_transpose3d_ref(x, w, bias, y, p); });
+}
+
+}  // namespace detail
+}  // namespace ops
+}  // namespace esm
