@@ -224,11 +224,14 @@ const char* kUsage =
     "                 [--device cpu|cuda] [--no-stages] [--layers] [--dump-output OUT.npy|OUT.pfm] [--dump-input IN.npy]\n"
     "                 [--serve]\n"
     "Times the whole network on a deterministic synthetic input (see the source header);\n"
-    "the last line is `median_ms=<x> min_ms=<y> max_ms=<z>`.\n";
+    "the last line is `median_ms=<x> min_ms=<y> max_ms=<z>`.\n"
+    "When OMP_WAIT_POLICY is unset, esm-bench sets it to PASSIVE and re-executes itself once\n"
+    "(OpenMP spin-waiting is very slow on shared cores); set OMP_WAIT_POLICY=ACTIVE to opt out.\n";
 
 }  // namespace
 
 int main(int argc, char** argv) {
+  esm_cli::ensure_passive_omp_wait(argv);
   return esm_cli::run_tool("esm-bench", [&]() -> int {
     for (int i = 1; i < argc; ++i) {
       const std::string a = argv[i];

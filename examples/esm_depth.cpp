@@ -90,7 +90,10 @@ const char* const kUsage =
     "  --threads N        OpenMP threads (default: all cores, or OMP_NUM_THREADS)\n"
     "  --device cpu|cuda  where the network runs (default cpu)\n"
     "  --profile          print a per-stage and per-layer time table\n"
-    "  --version, --help\n";
+    "  --version, --help\n"
+    "environment:\n"
+    "  OMP_WAIT_POLICY    when unset, esm-depth sets it to PASSIVE and re-executes itself once\n"
+    "                     (OpenMP spin-waiting is very slow on shared cores); ACTIVE opts out\n";
 
 // ---------------------------------------------------------------------------
 // Paths.
@@ -707,6 +710,7 @@ int run_sequence(const esm_cli::Args& a) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  esm_cli::ensure_passive_omp_wait(argv);
   return esm_cli::run_tool("esm-depth", [&]() -> int {
     for (int i = 1; i < argc; ++i) {
       const std::string s = argv[i];

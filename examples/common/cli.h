@@ -11,7 +11,36 @@
 #include <string>
 #include <vector>
 
+#if defined(__unix__) || defined(__APPLE__)
+#include <unistd.h>
+#endif
+
 namespace esm_cli {
+
+// OpenMP's default wait policy spins idle threads for a while after every
+// parallel region; on shared or oversubscribed cores that costs 2-10x (the
+// spinning threads steal the cores the working ones need). libgomp reads
+// OMP_WAIT_POLICY once, at program load, so setting it from main is too
+// late: when it is unset, this sets OMP_WAIT_POLICY=PASSIVE and re-executes
+// the program once (execv of /proc/self/exe with the same arguments). The
+// marker ESM_REEXECED guards against loops; if the exec fails (no /proc,
+// not Linux) the program simply goes on with the default policy. An
+// explicitly set OMP_WAIT_POLICY (e.g. ACTIVE on dedicated cores) is kept.
+// Call it first thing in main.
+inline void ensure_passive_omp_wait(char** argv) {
+#if defined(__linux__)
+  if (std::getenv("OMP_WAIT_POLICY") != nullptr || std::getenv("ESM_REEXECED") != nullptr) return;
+  if (setenv("OMP_WAIT_POLICY", "PASSIVE", 1) != 0) return;
+  if (setenv("ESM_REEXECED", "1", 1) != 0) return;
+  std::fflush(nullptr);
+  execv("/proc/self/exe", argv);
+  // exec failed: go on as before (the policy stays libgomp's default).
+  unsetenv("OMP_WAIT_POLICY");
+  unsetenv("ESM_REEXECED");
+#else
+  (void)argv;
+#endif
+}
 
 class Args {
  public:

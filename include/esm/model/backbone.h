@@ -360,7 +360,7 @@ class Backbone {
       ops::SqueezeExciteParams sp;
       sp.act = Activation::SiLU;
       sp.gate = Activation::Sigmoid;
-      Tensor y = ctx.alloc(h.shape());
+      Tensor y = ctx.alloc_uninit(h.shape());
       ops::squeeze_excite(h, b.se_w_reduce, &b.se_b_reduce, b.se_w_expand, &b.se_b_expand, y, sp);
       h = y;
     }

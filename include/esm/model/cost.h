@@ -29,7 +29,7 @@ class CostStem {
     ESM_REQUIRE(fl.shape() == fr.shape() && fl.rank() == 4, ErrorCode::ShapeMismatch,
                 "cost volume: left/right features ", fl.shape().str(), " vs ", fr.shape().str());
     const int64_t c = cost_ == CostVolume::Gwc ? kGroups : 1;
-    Tensor v = ctx.alloc(Shape{fl.dim(0), c, disparities_, fl.dim(2), fl.dim(3)});
+    Tensor v = ctx.alloc_uninit(Shape{fl.dim(0), c, disparities_, fl.dim(2), fl.dim(3)});
     if (cost_ == CostVolume::Gwc) {
       ops::GwcVolumeParams p;
       p.max_disp = disparities_;

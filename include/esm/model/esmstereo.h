@@ -118,7 +118,7 @@ class EsmStereoNet {
 
     // Initial disparity [1, 1, h, w].
     const Shape c4{cost.dim(0), cost.dim(2), cost.dim(3), cost.dim(4)};
-    Tensor init = ctx.alloc(Shape{cost.dim(0), 1, cost.dim(3), cost.dim(4)});
+    Tensor init = ctx.alloc_uninit(Shape{cost.dim(0), 1, cost.dim(3), cost.dim(4)});
     if (cfg_.variant == Variant::L) {
       ops::TopkRegressionParams p;
       p.k = 2;
@@ -163,7 +163,7 @@ class EsmStereoNet {
       ctx.keep(name + "_disp", d);
     }
 
-    Tensor out = ctx.alloc(Shape{d.dim(0), d.dim(2), d.dim(3)});
+    Tensor out = ctx.alloc_uninit(Shape{d.dim(0), d.dim(2), d.dim(3)});
     ops::scale(d.reshape(out.shape()), out, 4.0f);
     ctx.keep("final", out);
     return out;

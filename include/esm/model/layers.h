@@ -75,6 +75,8 @@ struct RunContext {
   Profiler* profiler = nullptr;                   // null: nothing timed
 
   Tensor alloc(const Shape& s) const { return arena ? arena->alloc(s) : Tensor::zeros(s); }
+  // Contents unspecified (Arena::alloc_uninit): only for outputs the op overwrites completely.
+  Tensor alloc_uninit(const Shape& s) const { return arena ? arena->alloc_uninit(s) : Tensor::zeros(s); }
   bool keeping() const { return stages != nullptr; }
   void keep(const std::string& name, const Tensor& t) const {
     if (stages) (*stages)[name] = t.clone();
@@ -126,7 +128,7 @@ struct ConvLayer {
   }
   // y = act(conv(x) + bias), y taken from the context.
   Tensor forward(const Tensor& x, const RunContext& ctx) const {
-    Tensor y = ctx.alloc(output_shape(x.shape()));
+    Tensor y = ctx.alloc_uninit(output_shape(x.shape()));  // every conv path writes all of y
     Profiler::Scope timer(ctx.profiler, name, false, ctx.profiler ? macs(x.shape()) : 0);
     run(x, y);
     return y;
@@ -269,7 +271,7 @@ inline Tensor cat_channels(const std::vector<Tensor>& xs, const RunContext& ctx)
     c += x.dim(1);
   }
   s[1] = c;
-  Tensor y = ctx.alloc(s);
+  Tensor y = ctx.alloc_uninit(s);
   ops::ConcatParams p;
   p.dim = 1;
   ops::concat(xs, y, p);
@@ -279,7 +281,7 @@ inline Tensor cat_channels(const std::vector<Tensor>& xs, const RunContext& ctx)
 // x[..., 0:extent] (a window at the origin, as the reference's slicing).
 inline Tensor crop_origin(const Tensor& x, const Shape& extent, const RunContext& ctx) {
   if (extent == x.shape()) return x;
-  Tensor y = ctx.alloc(extent);
+  Tensor y = ctx.alloc_uninit(extent);
   ops::CropParams p;
   p.start = std::vector<int64_t>(static_cast<std::size_t>(x.rank()), 0);
   ops::crop(x, y, p);
@@ -288,7 +290,7 @@ inline Tensor crop_origin(const Tensor& x, const Shape& extent, const RunContext
 
 // F.interpolate(x, size=(h, w), mode).
 inline Tensor resize_to(const Tensor& x, int64_t h, int64_t w, ops::ResizeMode mode, const RunContext& ctx) {
-  Tensor y = ctx.alloc(Shape{x.dim(0), x.dim(1), h, w});
+  Tensor y = ctx.alloc_uninit(Shape{x.dim(0), x.dim(1), h, w});
   ops::ResizeParams p;
   p.out_h = h;
   p.out_w = w;
@@ -299,7 +301,7 @@ inline Tensor resize_to(const Tensor& x, int64_t h, int64_t w, ops::ResizeMode m
 
 // F.interpolate(x, scale_factor=s, mode='bilinear', align_corners=False).
 inline Tensor upsample_bilinear(const Tensor& x, int64_t s, const RunContext& ctx) {
-  Tensor y = ctx.alloc(Shape{x.dim(0), x.dim(1), x.dim(2) * s, x.dim(3) * s});
+  Tensor y = ctx.alloc_uninit(Shape{x.dim(0), x.dim(1), x.dim(2) * s, x.dim(3) * s});
   ops::resize_scale(x, y, static_cast<float>(s));
   return y;
 }
@@ -309,14 +311,14 @@ inline void add_into(Tensor& y, const Tensor& x) { ops::add_inplace(y, x); }
 
 // a * b with broadcasting of b (same rank, size-1 dims broadcast).
 inline Tensor mul_broadcast(const Tensor& a, const Tensor& b, const RunContext& ctx) {
-  Tensor y = ctx.alloc(a.shape());
+  Tensor y = ctx.alloc_uninit(a.shape());
   ops::binary(a, b, y, ops::BinaryOp::Mul);
   return y;
 }
 
 // Per-pixel LayerNorm over channels (weight only, biased variance, eps 1e-5).
 inline Tensor layernorm_channels(const Tensor& x, const Tensor& w, const RunContext& ctx) {
-  Tensor y = ctx.alloc(x.shape());
+  Tensor y = ctx.alloc_uninit(x.shape());
   ops::LayerNormParams p;
   p.eps = 1e-5f;
   ops::layernorm_channels(x, w, y, p);
@@ -327,7 +329,7 @@ inline Tensor layernorm_channels(const Tensor& x, const Tensor& w, const RunCont
 inline Tensor pixel_shuffle(const Tensor& x, int64_t r, Activation act, const RunContext& ctx) {
   ESM_REQUIRE(x.rank() == 4 && x.dim(1) % (r * r) == 0, ErrorCode::ShapeMismatch, "pixel shuffle by ", r, " of ",
               x.shape().str());
-  Tensor y = ctx.alloc(Shape{x.dim(0), x.dim(1) / (r * r), x.dim(2) * r, x.dim(3) * r});
+  Tensor y = ctx.alloc_uninit(Shape{x.dim(0), x.dim(1) / (r * r), x.dim(2) * r, x.dim(3) * r});
   ops::PixelShuffleParams p;
   p.upscale = static_cast<int>(r);
   p.act = act;
@@ -337,7 +339,7 @@ inline Tensor pixel_shuffle(const Tensor& x, int64_t r, Activation act, const Ru
 
 // rearrange 'b (g d) h w -> b (d g) h w'.
 inline Tensor channel_shuffle(const Tensor& x, int64_t groups, const RunContext& ctx) {
-  Tensor y = ctx.alloc(x.shape());
+  Tensor y = ctx.alloc_uninit(x.shape());
   ops::ChannelShuffleParams p;
   p.groups = static_cast<int>(groups);
   ops::channel_shuffle(x, y, p);

@@ -88,13 +88,64 @@ inline Tensor gwc_volume_ref(const Tensor& fl, const Tensor& fr, const GwcVolume
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+// Fast path: the reference's arithmetic (float products, summed in double in
+// channel order, one rounding, then / Cg) reorganised so that it vectorises:
+// one task per (n, g, d) plane (OpenMP), per row a double accumulator row
+// over x, channels outermost. Bit-identical to gwc_volume_ref.
+inline void gwc_volume_fast(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
+  require_f32(fl, 4, "gwc_volume", "fl");
+  require_f32(fr, 4, "gwc_volume", "fr");
+  const Shape out = gwc_volume_output_shape(fl.shape(), fr.shape(), p);
+  require_out(y, out, "gwc_volume");
+  const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3);
+  const int64_t G = p.groups, Cg = C / G, D = p.max_disp, HW = H * W;
+  const float* pl = fl.data<float>();
+  const float* pr = fr.data<float>();
+  float* py = y.data<float>();
+  const int64_t planes = N * G * D;
+#if defined(_OPENMP)
+#pragma omp parallel if (planes * HW * Cg >= (int64_t(1) << 16))
+#endif
+  {
+    std::vector<double> acc(static_cast<std::size_t>(W > 0 ? W : 1));
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1)
+#endif
+    for (int64_t t = 0; t < planes; ++t) {
+      const int64_t d = t % D, g = (t / D) % G, n = t / (D * G);
+      const float* L = pl + (n * C + g * Cg) * HW;
+      const float* R = pr + (n * C + g * Cg) * HW;
+      float* V = py + t * HW;
+      const int64_t x0 = d < W ? d : W, nx = W - x0;
+      double* a = acc.data();
+      for (int64_t h = 0; h < H; ++h) {
+        float* Vr = V + h * W;
+        for (int64_t x = 0; x < x0; ++x) Vr[x] = 0.0f;
+        if (nx <= 0) continue;
+        for (int64_t x = 0; x < nx; ++x) a[x] = 0.0;
+        for (int64_t c = 0; c < Cg; ++c) {
+          const float* Lr = L + c * HW + h * W + x0;
+          const float* Rr = R + c * HW + h * W;  // x - d, x >= d
+          for (int64_t x = 0; x < nx; ++x) {
+            const float prod = Lr[x] * Rr[x];
+            a[x] += prod;
+          }
+        }
+        for (int64_t x = 0; x < nx; ++x) Vr[x0 + x] = static_cast<float>(a[x]) / static_cast<float>(Cg);
+      }
+    }
+  }
+}
+
+// Dispatch entry point: the fast path (gwc_volume_ref is the specification).
 inline void gwc_volume(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
-  gwc_volume_ref(fl, fr, y, p);
+  gwc_volume_fast(fl, fr, y, p);
 }
 
 inline Tensor gwc_volume(const Tensor& fl, const Tensor& fr, const GwcVolumeParams& p) {
-  return gwc_volume_ref(fl, fr, p);
+  Tensor y = Tensor::zeros(gwc_volume_output_shape(fl.shape(), fr.shape(), p));
+  gwc_volume(fl, fr, y, p);
+  return y;
 }
 
 // fl, fr [N, C, H, W] -> [N, 1, D, H, W].

@@ -106,8 +106,98 @@ inline Tensor binary_ref(const Tensor& a, const Tensor& b, BinaryOp op) {
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
-inline void binary(const Tensor& a, const Tensor& b, Tensor& y, BinaryOp op) { binary_ref(a, b, y, op); }
+namespace detail {
+// Fast path for operands of the output's shape: a flat elementwise loop
+// (vectorised, OpenMP over large tensors). Bit-identical to the reference
+// (the same single float operation per element).
+template <typename F>
+inline void same_shape_apply(const float* pa, const float* pb, float* py, int64_t n, F f) {
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (n >= (int64_t(1) << 16))
+#endif
+  for (int64_t i = 0; i < n; ++i) py[i] = f(pa[i], pb[i]);
+}
+
+// broadcast_apply with the rows (runs along the last dim) shared out over
+// OpenMP threads, each row's operand offsets computed from its index. The
+// same operation per element as broadcast_apply: bit-identical.
+template <typename F>
+inline void broadcast_apply_parallel(const float* pa, const Shape& sa, const float* pb, const Shape& sb, float* py,
+                                     const Shape& out, F f) {
+  const int64_t n = out.numel();
+  if (n == 0) return;
+  const int r = out.rank();
+  const auto ta = broadcast_strides(sa, out), tb = broadcast_strides(sb, out);
+  const int64_t inner = out[r - 1];
+  const int64_t ia = ta[static_cast<std::size_t>(r - 1)], ib = tb[static_cast<std::size_t>(r - 1)];
+  const int64_t rows = n / inner;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (n >= (int64_t(1) << 16))
+#endif
+  for (int64_t row = 0; row < rows; ++row) {
+    int64_t oa = 0, ob = 0, t = row;
+    for (int k = r - 2; k >= 0; --k) {
+      const int64_t i = t % out[k];
+      t /= out[k];
+      oa += i * ta[static_cast<std::size_t>(k)];
+      ob += i * tb[static_cast<std::size_t>(k)];
+    }
+    float* yr = py + row * inner;
+    const float* ar = pa + oa;
+    const float* br = pb + ob;
+    if (ia == 1 && ib == 1) {
+      for (int64_t i = 0; i < inner; ++i) yr[i] = f(ar[i], br[i]);
+    } else if (ia == 1 && ib == 0) {
+      const float v = br[0];
+      for (int64_t i = 0; i < inner; ++i) yr[i] = f(ar[i], v);
+    } else {
+      for (int64_t i = 0; i < inner; ++i) yr[i] = f(ar[i * ia], br[i * ib]);
+    }
+  }
+}
+}  // namespace detail
+
+// Dispatch entry point: the flat fast path when both operands have the
+// output's shape, else the reference path.
+inline void binary(const Tensor& a, const Tensor& b, Tensor& y, BinaryOp op) {
+  if ((op == BinaryOp::Add || op == BinaryOp::Mul) && a.defined() && b.defined() && y.defined() &&
+      a.dtype() == DType::F32 && b.dtype() == DType::F32 && y.dtype() == DType::F32 && a.is_contiguous() &&
+      b.is_contiguous() && y.is_contiguous() && a.shape() == b.shape() && y.shape() == a.shape() &&
+      (y.data<float>() == a.data<float>() || y.data<float>() == b.data<float>() ||
+       (y.data<float>() + y.numel() <= a.data<float>() || a.data<float>() + a.numel() <= y.data<float>()))) {
+    if (op == BinaryOp::Add)
+      detail::same_shape_apply(a.data<float>(), b.data<float>(), y.data<float>(), a.numel(),
+                               [](float u, float v) { return u + v; });
+    else
+      detail::same_shape_apply(a.data<float>(), b.data<float>(), y.data<float>(), a.numel(),
+                               [](float u, float v) { return u * v; });
+    return;
+  }
+  // Broadcast operands (e.g. the cost volume times the attention map): the
+  // reference's checks, then its loop in parallel rows. y must not overlap
+  // an operand here (the reference allows only exact aliasing of an operand
+  // with the output shape, which the flat path above handles).
+  if ((op == BinaryOp::Add || op == BinaryOp::Mul) && a.defined() && b.defined() && y.defined() &&
+      a.dtype() == DType::F32 && b.dtype() == DType::F32 && y.dtype() == DType::F32 && a.is_contiguous() &&
+      b.is_contiguous() && y.is_contiguous() && a.rank() >= 1 && b.rank() >= 1 &&
+      y.data<float>() != a.data<float>() && y.data<float>() != b.data<float>()) {
+    const Shape out = binary_output_shape(a.shape(), b.shape());
+    require_out(y, out, "binary");
+    const float *ya = y.data<float>(), *ye = ya + y.numel();
+    const bool disjoint = (ye <= a.data<float>() || a.data<float>() + a.numel() <= ya) &&
+                          (ye <= b.data<float>() || b.data<float>() + b.numel() <= ya);
+    if (disjoint && out.rank() >= 1) {
+      if (op == BinaryOp::Add)
+        detail::broadcast_apply_parallel(a.data<float>(), a.shape(), b.data<float>(), b.shape(), y.data<float>(), out,
+                                         [](float u, float v) { return u + v; });
+      else
+        detail::broadcast_apply_parallel(a.data<float>(), a.shape(), b.data<float>(), b.shape(), y.data<float>(), out,
+                                         [](float u, float v) { return u * v; });
+      return;
+    }
+  }
+  binary_ref(a, b, y, op);
+}
 
 inline Tensor binary(const Tensor& a, const Tensor& b, BinaryOp op) { return binary_ref(a, b, op); }
 
@@ -124,8 +214,17 @@ inline void add_inplace_ref(Tensor& y, const Tensor& x) {
   detail::broadcast_apply(py, y.shape(), x.data<float>(), x.shape(), py, out, [](float u, float v) { return u + v; });
 }
 
-// Dispatch entry point (today: the reference path).
-inline void add_inplace(Tensor& y, const Tensor& x) { add_inplace_ref(y, x); }
+// Dispatch entry point: the flat fast path when x has y's shape (the
+// residual adds), else the reference path. Bit-identical to the reference.
+inline void add_inplace(Tensor& y, const Tensor& x) {
+  if (y.defined() && x.defined() && y.dtype() == DType::F32 && x.dtype() == DType::F32 && y.is_contiguous() &&
+      x.is_contiguous() && x.shape() == y.shape() && x.data<float>() != y.data<float>()) {
+    float* py = y.data<float>();
+    detail::same_shape_apply(py, x.data<float>(), py, y.numel(), [](float u, float v) { return u + v; });
+    return;
+  }
+  add_inplace_ref(y, x);
+}
 
 // x [...] -> [...] same shape.
 inline Shape scale_output_shape(const Shape& x) { return x; }
@@ -146,8 +245,16 @@ inline Tensor scale_ref(const Tensor& x, float s) {
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
-inline void scale(const Tensor& x, Tensor& y, float s) { scale_ref(x, y, s); }
+// Dispatch entry point (the reference loop, parallel over large tensors: bit-identical).
+inline void scale(const Tensor& x, Tensor& y, float s) {
+  if (x.defined() && y.defined() && x.dtype() == DType::F32 && y.dtype() == DType::F32 && x.is_contiguous() &&
+      y.is_contiguous() && x.shape() == y.shape()) {
+    detail::same_shape_apply(x.data<float>(), x.data<float>(), y.data<float>(), x.numel(),
+                             [s](float u, float) { return u * s; });
+    return;
+  }
+  scale_ref(x, y, s);
+}
 
 inline Tensor scale(const Tensor& x, float s) { return scale_ref(x, s); }
 

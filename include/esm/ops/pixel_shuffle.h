@@ -54,10 +54,42 @@ inline Tensor pixel_shuffle_ref(const Tensor& x, const PixelShuffleParams& p) {
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
-inline void pixel_shuffle(const Tensor& x, Tensor& y, const PixelShuffleParams& p = {}) { pixel_shuffle_ref(x, y, p); }
+// Fast path: one task per output row (OpenMP), the row interleaved from its
+// r source rows, then the activation in place with the SIMD epilogue
+// (simd::activation_inplace, as the conv fast paths: None/ReLU/ReLU6 exact,
+// GELU/SiLU/Sigmoid within ~1e-6 of the scalar apply_activation).
+inline void pixel_shuffle_fast(const Tensor& x, Tensor& y, const PixelShuffleParams& p = {}) {
+  require_f32(x, 4, "pixel_shuffle", "x");
+  const Shape out = pixel_shuffle_output_shape(x.shape(), p);
+  require_out(y, out, "pixel_shuffle");
+  const int64_t r = p.upscale;
+  const int64_t N = out[0], C = out[1], H = x.dim(2), W = x.dim(3), OH = out[2], OW = out[3];
+  const float* px = x.data<float>();
+  float* py = y.data<float>();
+  const int64_t rows = N * C * OH;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (rows * OW >= (int64_t(1) << 16))
+#endif
+  for (int64_t row = 0; row < rows; ++row) {
+    const int64_t oh = row % OH, nc = row / OH;
+    const int64_t h = oh / r, i = oh % r;
+    float* dst = py + row * OW;
+    for (int64_t j = 0; j < r; ++j) {
+      const float* src = px + (nc * r * r + i * r + j) * H * W + h * W;
+      for (int64_t w = 0; w < W; ++w) dst[w * r + j] = src[w];
+    }
+    if (p.act != Activation::None) simd::activation_inplace(dst, OW, p.act);
+  }
+}
 
-inline Tensor pixel_shuffle(const Tensor& x, const PixelShuffleParams& p = {}) { return pixel_shuffle_ref(x, p); }
+// Dispatch entry point: the fast path (pixel_shuffle_ref is the specification).
+inline void pixel_shuffle(const Tensor& x, Tensor& y, const PixelShuffleParams& p = {}) { pixel_shuffle_fast(x, y, p); }
+
+inline Tensor pixel_shuffle(const Tensor& x, const PixelShuffleParams& p = {}) {
+  Tensor y = Tensor::zeros(pixel_shuffle_output_shape(x.shape(), p));
+  pixel_shuffle(x, y, p);
+  return y;
+}
 
 }  // namespace ops
 }  // namespace esm

@@ -99,7 +99,9 @@ inline ResizeAxis resize_axis(int64_t in, int64_t out, double scale_factor, Resi
 }
 
 // x [N, C, H, W] -> y [N, C, OH, OW] with the given per-axis scale factors (<= 0: size rule).
-inline void resize_impl(const Tensor& x, Tensor& y, double sf_h, double sf_w, ResizeMode mode) {
+// `parallel`: output rows shared out over OpenMP threads (the fast entry
+// points; every row is computed exactly as in the serial reference loop).
+inline void resize_impl(const Tensor& x, Tensor& y, double sf_h, double sf_w, ResizeMode mode, bool parallel = false) {
   const int64_t NC = x.dim(0) * x.dim(1), H = x.dim(2), W = x.dim(3), OH = y.dim(2), OW = y.dim(3);
   // PyTorch takes its channels-last kernel when x is also channels-last
   // contiguous, i.e. C == 1 (every disparity map) or H == W == 1.
@@ -108,10 +110,16 @@ inline void resize_impl(const Tensor& x, Tensor& y, double sf_h, double sf_w, Re
   const ResizeAxis aw = resize_axis(W, OW, sf_w, mode);
   const float* px = x.data<float>();
   float* py = y.data<float>();
-  for (int64_t nc = 0; nc < NC; ++nc) {
+  const int64_t rows = NC * OH;
+  (void)parallel;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (parallel && rows * OW >= (int64_t(1) << 16))
+#endif
+  for (int64_t rr = 0; rr < rows; ++rr) {
+    const int64_t nc = rr / OH, oh = rr % OH;
     const float* src = px + nc * H * W;
     float* dst = py + nc * OH * OW;
-    for (int64_t oh = 0; oh < OH; ++oh) {
+    {
       const std::size_t kh = static_cast<std::size_t>(oh);
       const float* r0 = src + ah.i0[kh] * W;
       const float* r1 = src + ah.i1[kh] * W;
@@ -175,8 +183,15 @@ inline Tensor resize_ref(const Tensor& x, const ResizeParams& p) {
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
-inline void resize(const Tensor& x, Tensor& y, const ResizeParams& p) { resize_ref(x, y, p); }
+// Dispatch entry point: the reference computation with its output rows in
+// parallel (OpenMP): bit-identical to resize_ref.
+inline void resize(const Tensor& x, Tensor& y, const ResizeParams& p) {
+  require_f32(x, 4, "resize", "x");
+  const Shape out = resize_output_shape(x.shape(), p);
+  require_out(y, out, "resize");
+  ESM_REQUIRE(x.data<float>() != y.data<float>(), ErrorCode::InvalidArgument, "resize: y must not alias x");
+  detail::resize_impl(x, y, 0.0, 0.0, p.mode, /*parallel=*/true);
+}
 
 inline Tensor resize(const Tensor& x, const ResizeParams& p) { return resize_ref(x, p); }
 
@@ -208,9 +223,13 @@ inline Tensor resize_scale_ref(const Tensor& x, double scale, ResizeMode mode = 
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+// Dispatch entry point: as resize_scale_ref, output rows in parallel (bit-identical).
 inline void resize_scale(const Tensor& x, Tensor& y, double scale, ResizeMode mode = ResizeMode::Bilinear) {
-  resize_scale_ref(x, y, scale, mode);
+  require_f32(x, 4, "resize_scale", "x");
+  const Shape out = resize_scale_output_shape(x.shape(), scale, mode);
+  require_out(y, out, "resize_scale");
+  ESM_REQUIRE(x.data<float>() != y.data<float>(), ErrorCode::InvalidArgument, "resize_scale: y must not alias x");
+  detail::resize_impl(x, y, scale, scale, mode, /*parallel=*/true);
 }
 
 inline Tensor resize_scale(const Tensor& x, double scale, ResizeMode mode = ResizeMode::Bilinear) {

@@ -101,15 +101,90 @@ inline Tensor squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const 
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+// Fast path: the two passes over x (the mean per channel, the excite
+// multiply) in parallel over (n, c) (OpenMP); the mean sums in double with 8
+// interleaved partial sums (vectorised; the reference sums in one chain, so
+// the mean may differ in the last float bit: |fast - ref| <= 1e-6 relative,
+// tests/test_ops_fast_misc.cpp). The tiny reduce/expand products are the
+// reference's code.
+inline void squeeze_excite_fast(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
+                                const Tensor& w_expand, const Tensor* b_expand, Tensor& y,
+                                const SqueezeExciteParams& p) {
+  require_f32(x, 4, "squeeze_excite", "x");
+  require_f32(w_reduce, 4, "squeeze_excite", "w_reduce");
+  require_f32(w_expand, 4, "squeeze_excite", "w_expand");
+  const Shape out = squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p);
+  const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3), R = w_reduce.dim(0);
+  if (b_reduce) {
+    require_f32(*b_reduce, 1, "squeeze_excite", "b_reduce");
+    ESM_REQUIRE(b_reduce->dim(0) == R, ErrorCode::ShapeMismatch, "squeeze_excite: b_reduce must be [", R,
+                "], got ", b_reduce->shape().str());
+  }
+  if (b_expand) {
+    require_f32(*b_expand, 1, "squeeze_excite", "b_expand");
+    ESM_REQUIRE(b_expand->dim(0) == C, ErrorCode::ShapeMismatch, "squeeze_excite: b_expand must be [", C,
+                "], got ", b_expand->shape().str());
+  }
+  require_out(y, out, "squeeze_excite");
+  const float* px = x.data<float>();
+  const float* wr = w_reduce.data<float>();  // [R, C]
+  const float* we = w_expand.data<float>();  // [C, R]
+  const float* br = b_reduce ? b_reduce->data<float>() : nullptr;
+  const float* be = b_expand ? b_expand->data<float>() : nullptr;
+  float* py = y.data<float>();
+  const int64_t NC = N * C;
+  const bool par = NC * HW >= (int64_t(1) << 16);
+  std::vector<float> mean(static_cast<std::size_t>(NC)), gate(static_cast<std::size_t>(NC)),
+      hidden(static_cast<std::size_t>(R));
+  (void)par;
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (par)
+#endif
+  for (int64_t nc = 0; nc < NC; ++nc) {  // squeeze
+    const float* xc = px + nc * HW;
+    double part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+    int64_t i = 0;
+    for (; i + 8 <= HW; i += 8)
+      for (int k = 0; k < 8; ++k) part[k] += xc[i + k];
+    for (int k = 0; i < HW; ++i, ++k) part[k] += xc[i];
+    const double s = ((part[0] + part[1]) + (part[2] + part[3])) + ((part[4] + part[5]) + (part[6] + part[7]));
+    mean[static_cast<std::size_t>(nc)] = static_cast<float>(s / static_cast<double>(HW));
+  }
+  for (int64_t n = 0; n < N; ++n) {
+    const float* m = mean.data() + n * C;
+    for (int64_t r = 0; r < R; ++r) {  // reduce: [R, C] x [C]
+      double s = br ? br[r] : 0.0;
+      for (int64_t c = 0; c < C; ++c) s += static_cast<double>(wr[r * C + c]) * m[c];
+      hidden[static_cast<std::size_t>(r)] = apply_activation(p.act, static_cast<float>(s));
+    }
+    for (int64_t c = 0; c < C; ++c) {  // expand: [C, R] x [R]
+      double s = be ? be[c] : 0.0;
+      for (int64_t r = 0; r < R; ++r) s += static_cast<double>(we[c * R + r]) * hidden[static_cast<std::size_t>(r)];
+      gate[static_cast<std::size_t>(n * C + c)] = apply_activation(p.gate, static_cast<float>(s));
+    }
+  }
+#if defined(_OPENMP)
+#pragma omp parallel for schedule(static) if (par)
+#endif
+  for (int64_t nc = 0; nc < NC; ++nc) {  // excite
+    const float g = gate[static_cast<std::size_t>(nc)];
+    const float* xc = px + nc * HW;
+    float* yc = py + nc * HW;
+    for (int64_t i = 0; i < HW; ++i) yc[i] = xc[i] * g;
+  }
+}
+
+// Dispatch entry point: the fast path (squeeze_excite_ref is the specification).
 inline void squeeze_excite(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce, const Tensor& w_expand,
                            const Tensor* b_expand, Tensor& y, const SqueezeExciteParams& p = {}) {
-  squeeze_excite_ref(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
+  squeeze_excite_fast(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
 }
 
 inline Tensor squeeze_excite(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce, const Tensor& w_expand,
                              const Tensor* b_expand, const SqueezeExciteParams& p = {}) {
-  return squeeze_excite_ref(x, w_reduce, b_reduce, w_expand, b_expand, p);
+  Tensor y = Tensor::zeros(squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p));
+  squeeze_excite(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
+  return y;
 }
 
 }  // namespace ops
