@@ -427,17 +427,41 @@ def _to_u8(img):
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def sample_clean(seed, H, W):
+ALIGN_CELL = 16    # ESMStereo-S builds its cost volume at 1/16 resolution
+
+
+def align_surfaces(surfaces, seed, p):
+    """Curriculum helper: with probability p per surface, make it fronto-parallel
+    with a disparity that is a multiple of ALIGN_CELL px.  At 1/16 resolution
+    such a surface shifts by a whole number of feature cells, so even randomly
+    initialised features match; sub-cell shifts only match once the features
+    have learned some shift invariance.  Uses its own random stream, so the
+    scene (shapes, textures, augmentation) is the same for every p."""
+    if p <= 0:
+        return surfaces
+    rng = np.random.default_rng([int(seed), 0xA11])
+    top = ALIGN_CELL * int((MAX_DISP - 1) // ALIGN_CELL)
+    for s in surfaces:
+        if rng.random() < p:
+            s.gx = s.gy = 0.0
+            s.bulge = 0.0
+            s.d0 = float(min(top, ALIGN_CELL * round(s.d0 / ALIGN_CELL)))
+    return surfaces
+
+
+def sample_clean(seed, H, W, align=0.0):
     """Un-augmented views (float [0,1]) and left disparity; for checks."""
     rng = np.random.default_rng([int(seed), 0x5EED])
-    left, right, disp = render(make_scene(rng, H, W), H, W)
+    surfaces = align_surfaces(make_scene(rng, H, W), seed, align)
+    left, right, disp = render(surfaces, H, W)
     return left, right, disp, rng
 
 
-def sample(seed, H=256, W=512, augment=True, occlude=True):
+def sample(seed, H=256, W=512, augment=True, occlude=True, align=0.0):
     """One scene -> (left uint8 HxWx3, right uint8 HxWx3, disp float32 HxW).
-    augment: photometric jitter per view; occlude: the right-view patch."""
-    left, right, disp, rng = sample_clean(seed, H, W)
+    augment: photometric jitter per view; occlude: the right-view patch;
+    align: probability that a surface gets a whole-cell disparity (curriculum)."""
+    left, right, disp, rng = sample_clean(seed, H, W, align)
     if augment:
         left = photometric(rng, left)
         right = photometric(rng, right)
@@ -472,14 +496,14 @@ def occlusion_mask(disp_left, disp_right_zb):
     return ok & (np.abs(dr - disp_left) < 0.5)
 
 
-def check(seeds, H, W):
+def check(seeds, H, W, align=0.0):
     """Warp the clean right view onto the left with the ground truth; report the
     photometric error on pixels visible in both views (should be small; the
     residual comes from resampling textures at non-integer positions)."""
     errs, fracs = [], []
     for sd in seeds:
         rng = np.random.default_rng([int(sd), 0x5EED])
-        surfaces = make_scene(rng, H, W)
+        surfaces = align_surfaces(make_scene(rng, H, W), sd, align)
         # right z-buffer: render again to get the right depth map
         left, right, disp = render(surfaces, H, W)
         zr = _right_zbuffer(surfaces, H, W)
@@ -532,14 +556,15 @@ def colour_disp(d):
     return _to_u8(cols[i] * (1 - f) + cols[i + 1] * f)
 
 
-def preview(path, seed, H, W, n):
+def preview(path, seed, H, W, n, align=0.0):
     from PIL import Image
     rows = []
     for k in range(n):
-        l, r, d = sample(seed + k, H, W)
-        lc, rc, _, rng = sample_clean(seed + k, H, W)
+        l, r, d = sample(seed + k, H, W, align=align)
+        lc, rc, _, rng = sample_clean(seed + k, H, W, align)
         warped, valid = warp_right_to_left(rc, d)
-        zr = _right_zbuffer(make_scene(np.random.default_rng([int(seed + k), 0x5EED]), H, W), H, W)
+        zr = _right_zbuffer(align_surfaces(make_scene(np.random.default_rng([int(seed + k), 0x5EED]), H, W),
+                                           seed + k, align), H, W)
         vis = occlusion_mask(d, zr) & valid
         diff = _to_u8(np.clip(np.abs(warped - lc) * 4, 0, 1)) * vis[..., None]
         diff[~vis] = (90, 0, 90)
@@ -559,11 +584,13 @@ def main():
     ap.add_argument('--H', type=int, default=256)
     ap.add_argument('--W', type=int, default=512)
     ap.add_argument('-n', type=int, default=3)
+    ap.add_argument('--align', type=float, default=0.0,
+                    help='probability of whole-cell (16 px) fronto-parallel surfaces')
     a = ap.parse_args()
     if a.preview:
-        preview(a.preview, a.seed, a.H, a.W, a.n)
+        preview(a.preview, a.seed, a.H, a.W, a.n, a.align)
     if a.check:
-        check(range(a.seed, a.seed + a.n), a.H, a.W)
+        check(range(a.seed, a.seed + a.n), a.H, a.W, a.align)
     if a.bench:
         t = time.time()
         for k in range(a.n):

@@ -72,10 +72,10 @@ def train_seed(seed, index):
     return seed * TRAIN_SEED_STRIDE + index
 
 
-def make_batch(seeds, H, W, augment=True, occlude=True):
+def make_batch(seeds, H, W, augment=True, occlude=True, align=0.0):
     ls, rs, ds = [], [], []
     for s in seeds:
-        l, r, d = synth_stereo.sample(s, H, W, augment=augment, occlude=occlude)
+        l, r, d = synth_stereo.sample(s, H, W, augment=augment, occlude=occlude, align=align)
         ls.append(l)
         rs.append(r)
         ds.append(d)
@@ -87,6 +87,26 @@ def lr_at(step, args):
         return args.lr * (0.1 + 0.9 * step / args.warmup)
     frac = step / max(args.steps, 1)
     return args.lr * LR_DECAY ** sum(frac >= m for m in LR_MILESTONES)
+
+
+def align_at(step, args):
+    """Curriculum: probability of whole-cell (16 px) fronto-parallel surfaces."""
+    a0, a1 = args.align_full * args.steps, args.align_end * args.steps
+    if step < a0:
+        return 1.0
+    if step >= a1:
+        return 0.0
+    return 1.0 - (step - a0) / max(a1 - a0, 1.0)
+
+
+def init_weight_at(step, args):
+    """Weight of the auxiliary loss on the initial (cost-volume) disparity."""
+    d0, d1 = args.init_decay[0] * args.steps, args.init_decay[1] * args.steps
+    if step < d0:
+        return args.init_weight
+    if step >= d1:
+        return 0.0
+    return args.init_weight * (1.0 - (step - d0) / max(d1 - d0, 1.0))
 
 
 def build(args):
@@ -246,7 +266,8 @@ def train(args):
         log.info(f"resumed from {ck_path} at step {step}")
     state["settings"] = {k: getattr(args, k) for k in
                          ("variant", "cost", "maxdisp", "lr", "warmup", "steps", "batch", "crop",
-                          "seed", "threads", "aux_weight", "freeze_bn_frac", "recalib_batches")}
+                          "seed", "threads", "aux_weight", "freeze_bn_frac", "recalib_batches", "init_weight",
+                          "init_decay", "align_full", "align_end")}
     step = state["step"]
     nparam = sum(p.numel() for p in model.parameters())
     log.info(f"ESMStereo-{args.variant} {args.cost}: {nparam / 1e6:.3f} M params; crop {H}x{W} "
@@ -267,6 +288,12 @@ def train(args):
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
+    captured = {}
+    # the initial disparity (regressed from the cost volume, 1/s resolution) is the
+    # first input of the upsampling module; capture it (with its graph) for the aux loss
+    model.module.upsample_module.register_forward_pre_hook(
+        lambda mod, inp: captured.__setitem__("init", inp[0]))
+    cv = model.module.vol_size
     freeze_at = int(round(args.freeze_bn_frac * args.steps)) if args.freeze_bn_frac > 0 else None
     set_train_mode(model, freeze_at is not None and step >= freeze_at)
     if freeze_at is not None:
@@ -288,11 +315,26 @@ def train(args):
                      f"batches and frozen ({time.time() - te:.0f} s)")
         t0 = time.time()
         seeds = [train_seed(args.seed, step * args.batch + b) for b in range(args.batch)]
-        left, right, gt, _, _ = make_batch(seeds, H, W)
+        p_align = align_at(step, args)
+        w_init = init_weight_at(step, args)
+        left, right, gt, _, _ = make_batch(seeds, H, W, align=p_align)
         t1 = time.time()
         outs = model(left, right, train_status=True)
         mask = (gt > 0) & (gt < args.maxdisp)
         loss = F.smooth_l1_loss(outs[0][mask], gt[mask], reduction="mean")
+        loss_init = torch.zeros(())
+        if w_init > 0:
+            # the S/M/L pipelines upsample without rescaling and the output is x4,
+            # so 4 * init is in full-resolution pixels; target: gt averaged per cell
+            init = captured["init"][:, 0] * 4
+            g = gt.clone()
+            g[~mask] = 0
+            cnt = F.avg_pool2d(mask[:, None].float(), cv)[:, 0]
+            gcell = F.avg_pool2d(g[:, None], cv)[:, 0] / cnt.clamp(min=1e-6)
+            cm = cnt > 0.5
+            if cm.any():
+                loss_init = F.smooth_l1_loss(init[cm], gcell[cm], reduction="mean")
+                loss = loss + w_init * loss_init
         if args.aux_weight > 0 and len(outs) > 1:
             h, w = outs[1].shape[-2:]
             gl = F.interpolate(gt[:, None], size=(h, w), mode="nearest")[:, 0]
@@ -309,12 +351,14 @@ def train(args):
         t2 = time.time()
         t_data += t1 - t0
         t_model += t2 - t1
-        state["history"].append([step, round(float(loss.item()), 4), round(epe, 4), round(t2 - t0, 3)])
-        window.append((loss.item(), epe, t2 - t0))
+        state["history"].append([step, round(float(loss.item()), 4), round(epe, 4), round(t2 - t0, 3),
+                                 round(float(loss_init.item()), 4)])
+        window.append((loss.item(), epe, t2 - t0, loss_init.item()))
         step += 1
         if step % args.log_every == 0 or step == 1:
             a = np.array(window)
-            log.info(f"step {step} lr {lr:.2e} loss {a[:, 0].mean():.3f} EPE {a[:, 1].mean():.2f} "
+            log.info(f"step {step} lr {lr:.2e} align {p_align:.2f} w_init {w_init:.2f} "
+                     f"loss {a[:, 0].mean():.3f} EPE {a[:, 1].mean():.2f} init-L {a[:, 3].mean():.2f} "
                      f"s/iter {a[:, 2].mean():.2f} (data {t_data / len(window):.2f})")
             window, t_data, t_model = [], 0.0, 0.0
         if args.eval_every and step % args.eval_every == 0:
@@ -349,6 +393,14 @@ def main():
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--aux-weight", type=float, default=0.0,
                     help="loss weight of the 1/4-resolution output (reference S: effectively 0)")
+    ap.add_argument("--init-weight", type=float, default=1.0,
+                    help="aux smooth-L1 loss on 4 x initial disparity vs per-cell mean gt (not in the reference)")
+    ap.add_argument("--init-decay", type=float, nargs=2, default=[0.5, 0.8], metavar=("FROM", "TO"),
+                    help="init-weight decays linearly to 0 between these fractions of --steps")
+    ap.add_argument("--align-full", type=float, default=0.125,
+                    help="fraction of --steps with all surfaces whole-cell aligned (curriculum)")
+    ap.add_argument("--align-end", type=float, default=0.375,
+                    help="the aligned fraction decays linearly to 0 by this fraction of --steps")
     ap.add_argument("--freeze-bn-frac", type=float, default=0.8,
                     help="at this fraction of --steps, re-estimate BatchNorm stats and train on "
                     "with BN in eval mode (as deployed); 0 = never")
