@@ -33,8 +33,8 @@ namespace esm {
 
 // Stage names of the paper's runtime breakdown (Table "Runtime breakdown of ESMStereo components").
 constexpr const char* kStageFeatures = "feature extraction";   // backbone, FeatUp, stems, matching heads (S: attention)
-constexpr const char* kStageCostVolume = "cost volume";        // gwc / norm-correlation volume construction
-constexpr const char* kStageAggregation = "aggregation";       // volume stem, 3D hourglass, disparity regression
+constexpr const char* kStageCostVolume = "cost volume";        // gwc / norm-correlation volume, built in chunks into its stem conv, + agg conv
+constexpr const char* kStageAggregation = "aggregation";       // 3D hourglass, disparity regression
 constexpr const char* kStageEsm = "ESM (refinement/upsampling)";  // ESM steps (S: conv_f2/conv_f0), final scale
 
 class Profiler {
@@ -78,13 +78,11 @@ class Profiler {
    public:
     Scope(Profiler* p, const std::string& name, bool is_stage, int64_t macs = 0)
         : p_(p), is_stage_(is_stage), macs_(macs) {
-      if (!p_) return;
-      name_ = name;
-      if (is_stage_) {
-        saved_stage_ = p_->current_stage_;
-        p_->current_stage_ = name_;
-      }
-      t0_ = std::chrono::steady_clock::now();
+      if (p_) start(name);
+    }
+    // For the stage constants: without a profiler no string is made (nothing allocated).
+    Scope(Profiler* p, const char* name, bool is_stage, int64_t macs = 0) : p_(p), is_stage_(is_stage), macs_(macs) {
+      if (p_) start(name);
     }
     ~Scope() { stop(); }
     // Ends the scope early (later calls and the destructor do nothing).
@@ -103,6 +101,15 @@ class Profiler {
     Scope& operator=(const Scope&) = delete;
 
    private:
+    void start(const std::string& name) {
+      name_ = name;
+      if (is_stage_) {
+        saved_stage_ = p_->current_stage_;
+        p_->current_stage_ = name_;
+      }
+      t0_ = std::chrono::steady_clock::now();
+    }
+
     Profiler* p_;
     bool is_stage_;
     int64_t macs_;

@@ -33,14 +33,22 @@ class Aggregation3d {
 
   // x [1, C, D, H, W] -> cost [1, 1, D, H, W] when D, H, W are multiples of 8; otherwise the
   // crops keep the reference's shapes (its output is 2x the first stage's size).
-  Tensor forward(const Tensor& x, const RunContext& ctx) const {
-    Tensor c1 = conv1_.forward(x, ctx);
+  // x by value: moved in, it dies after the first convolution. Every
+  // intermediate is dropped after its last use (the arena reuses its memory).
+  Tensor forward(Tensor x, const RunContext& ctx) const {
+    Tensor c1 = conv1_.forward(std::move(x), ctx);
     Tensor c2 = conv2_.forward(c1, ctx);
     Tensor c3 = conv3_.forward(c2, ctx);
     Tensor up3 = up_to(conv3_up_.forward(c3, ctx), c2, ctx);
-    c2 = agg0_.forward(cat_channels({up3, c2}, ctx), ctx);
+    c3 = Tensor();
+    Tensor cat2 = cat_channels({up3, c2}, ctx);
+    up3 = c2 = Tensor();
+    c2 = agg0_.forward(std::move(cat2), ctx);
     Tensor up2 = up_to(conv2_up_.forward(c2, ctx), c1, ctx);
-    c1 = agg1_.forward(cat_channels({up2, c1}, ctx), ctx);
+    c2 = Tensor();
+    Tensor cat1 = cat_channels({up2, c1}, ctx);
+    up2 = c1 = Tensor();
+    c1 = agg1_.forward(std::move(cat1), ctx);
     return conv1_up_.forward(c1, ctx);
   }
 

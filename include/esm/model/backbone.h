@@ -32,6 +32,7 @@
 #error "include <esm/esm.h>, not esm/model/backbone.h directly"
 #endif
 
+#include <algorithm>
 #include <cstdint>
 #include <map>
 #include <string>
@@ -253,13 +254,15 @@ class Backbone {
   }
 
   // One timm stage (0..5) on its input (the stem output or the previous stage's).
-  Tensor stage(int s, const Tensor& x, const RunContext& ctx = RunContext()) const {
+  // x by value: a caller that moves its input in lets it die after the first block.
+  Tensor stage(int s, Tensor x, const RunContext& ctx = RunContext()) const {
     require_built();
     ESM_REQUIRE(s >= 0 && s < kBackboneStages, ErrorCode::InvalidArgument, "backbone stage ", s,
                 " out of range 0..5");
     Tensor h = x.contiguous();
+    x = Tensor();
     for (const Block& b : blocks_)
-      if (b.row.stage == s) h = run_block(b, h, ctx);
+      if (b.row.stage == s) h = run_block(b, std::move(h), ctx);
     return h;
   }
 
@@ -267,14 +270,19 @@ class Backbone {
   // ImageNet-normalised); channels as backbone_feature_channels().
   std::vector<Tensor> forward(const Tensor& x, const RunContext& ctx = RunContext()) const {
     std::vector<Tensor> feats;
+    forward(x, ctx, feats);
+    return feats;
+  }
+  // The same into `feats` (cleared first; a reused vector allocates nothing).
+  void forward(const Tensor& x, const RunContext& ctx, std::vector<Tensor>& feats) const {
+    feats.clear();
     Tensor h = stem(x, ctx);
     ctx.keep("feature.stem", h);
     for (int s = 0; s < kBackboneStages; ++s) {
-      h = stage(s, h, ctx);
+      h = stage(s, std::move(h), ctx);
       ctx.keep("feature.stage" + std::to_string(s), h);
       if (s != 3) feats.push_back(h);  // stage 3 feeds stage 4 inside block3
     }
-    return feats;
   }
 
   // Multiply-accumulates of forward() on an input of shape x (convs and SE).
@@ -352,10 +360,44 @@ class Backbone {
     return b;
   }
 
-  static Tensor run_block(const Block& b, const Tensor& x, const RunContext& ctx) {
+  // An IR block's expanded tensor (pw output) above this many floats (8 MiB)
+  // is never made whole: pw and dw run on equal chunks of the expanded
+  // channels (dw is per channel), each chunk's dw output written straight
+  // into its channels of the dw output. Same arithmetic per element.
+  static constexpr int64_t kExpandChunkFloats = int64_t(2) << 20;
+
+  // dw(pw(x)) of an IR block: [1, in, H, W] -> [1, mid, H/s, W/s].
+  static Tensor expand_depthwise(const Block& b, const Tensor& x, const RunContext& ctx) {
+    const Shape hs = b.conv_a.output_shape(x.shape());  // [N, mid, H, W]
+    const int64_t mid = hs[1], per_channel = hs[0] * hs[2] * hs[3];
+    if (hs[0] != 1 || mid * per_channel <= kExpandChunkFloats) return b.conv_b.forward(b.conv_a.forward(x, ctx), ctx);
+    const int64_t nchunks = (mid * per_channel + kExpandChunkFloats - 1) / kExpandChunkFloats;
+    const int64_t cc = (mid + nchunks - 1) / nchunks;
+    Tensor y = ctx.alloc_uninit(b.conv_b.output_shape(hs));
+    ops::Conv2dParams pa = b.conv_a.p2(), pb = b.conv_b.p2();
+    for (int64_t c0 = 0; c0 < mid; c0 += cc) {
+      const int64_t c1 = std::min(mid, c0 + cc);
+      const Tensor wa = b.conv_a.weight.slice(0, c0, c1), ba = b.conv_a.bias.slice(0, c0, c1);
+      const Tensor wb = b.conv_b.weight.slice(0, c0, c1), bb = b.conv_b.bias.slice(0, c0, c1);
+      Tensor h = ctx.alloc_uninit(Shape{1, c1 - c0, hs[2], hs[3]});
+      {
+        Profiler::Scope t(ctx.profiler, b.conv_a.name, false, ctx.profiler ? b.conv_a.macs(x.shape()) / mid * (c1 - c0) : 0);
+        ops::detail::conv2d_dispatch(x, wa, &ba, h, pa);
+      }
+      Tensor yc = channel_range(y, c0, c1);
+      pb.groups = c1 - c0;
+      Profiler::Scope t(ctx.profiler, b.conv_b.name, false, ctx.profiler ? b.conv_b.macs(hs) / mid * (c1 - c0) : 0);
+      ops::detail::conv2d_dispatch(h, wb, &bb, yc, pb);
+    }
+    return y;
+  }
+
+  // x by value: without a residual it dies after the first conv (the arena reuses it).
+  static Tensor run_block(const Block& b, Tensor x, const RunContext& ctx) {
     const bool ir = b.row.type == BlockType::InvertedResidual;
-    Tensor h = b.conv_a.forward(x, ctx);       // DS: dw + BN + act; IR: pw + BN + act
-    if (ir) h = b.conv_b.forward(h, ctx);      // IR: dw + BN + act
+    // DS: dw + BN + act; IR: pw + BN + act, then dw + BN + act
+    Tensor h = ir ? expand_depthwise(b, x, ctx) : b.conv_a.forward(x, ctx);
+    if (!backbone_block_has_skip(b.row)) x = Tensor();
     if (b.has_se) {
       ops::SqueezeExciteParams sp;
       sp.act = Activation::SiLU;

@@ -127,7 +127,9 @@ class EsmStep {
                  const RunContext& ctx) const {
     Tensor dm = dm_.forward(disp, ctx);
     ctx.keep(stage + "_dm", dm);
-    Tensor x = spx_.forward(cat_channels({dm, f.spx}, ctx), ctx);
+    Tensor cat = cat_channels({dm, f.spx}, ctx);
+    dm = Tensor();  // intermediates are dropped after their last use (the arena reuses them)
+    Tensor x = spx_.forward(std::move(cat), ctx);
     ctx.keep(stage + "_spx", x);
     if (dims_.first) {
       x = to_feat_.forward(x, ctx);

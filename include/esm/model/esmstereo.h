@@ -24,6 +24,7 @@
 #error "include <esm/esm.h>, not esm/model/esmstereo.h directly"
 #endif
 
+#include <array>
 #include <map>
 #include <memory>
 #include <string>
@@ -74,28 +75,50 @@ class EsmStereoNet {
     bctx.profiler = ctx.profiler;
     ctx.keep("input_left", left);
     ctx.keep("input_right", right);
-    std::vector<Tensor> fl = backbone_.forward(left, bctx);
-    std::vector<Tensor> fr = backbone_.forward(right, bctx);
+    // This thread's feature lists, reused call after call (no allocation in
+    // steady state); emptied before the pass ends.
+    thread_local std::vector<Tensor> tl_fl, tl_fr, tl_sl, tl_sr;
+    std::vector<Tensor>& fl = tl_fl;
+    std::vector<Tensor>& fr = tl_fr;
+    std::vector<Tensor>& sl = tl_sl;
+    std::vector<Tensor>& sr = tl_sr;
+    backbone_.forward(left, bctx, fl);
+    backbone_.forward(right, bctx, fr);
     ESM_CHECK(fl.size() == 5 && fr.size() == 5);
     keep_list(ctx, "feat", fl, fr);
     if (!S) {
-      fl = feature_up_.forward(fl, ctx);
-      fr = feature_up_.forward(fr, ctx);
+      feature_up_.forward_in_place(fl, ctx);
+      feature_up_.forward_in_place(fr, ctx);
       keep_list(ctx, "featup", fl, fr);
     }
-    std::vector<Tensor> sl = stems_.forward(left, ctx);
-    std::vector<Tensor> sr = stems_.forward(right, ctx);
-    for (std::size_t i = 0; i < sl.size(); ++i) {
-      ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]);
-      ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]);
-    }
-
     // Matching features at 1/cv: feature index 0 (L: 1/4), 1 (M: 1/8), 3 (S: 1/16).
     const std::size_t mi = cfg_.variant == Variant::L ? 0 : cfg_.variant == Variant::M ? 1 : 3;
+    // Memory: of the right image's features only the matching one is read from here on.
+    for (std::size_t i = 0; i < fr.size(); ++i)
+      if (i != mi) fr[i] = Tensor();
+    stems_.forward(left, ctx, sl);
+    if (S)  // S reads only the last stem (matching); L, M also stem_2 (last ESM step)
+      for (std::size_t i = 0; i + 1 < sl.size(); ++i) ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]), sl[i] = Tensor();
+    stems_.forward(right, ctx, sr);
+    for (std::size_t i = 0; i + 1 < sr.size(); ++i) ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]), sr[i] = Tensor();
+    for (std::size_t i = 0; i < sl.size(); ++i) {
+      if (sl[i].defined()) ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]);
+      if (sr[i].defined()) ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]);
+    }
     Tensor ml = match_.forward(fl[mi], sl.back(), ctx);
     Tensor mr = match_.forward(fr[mi], sr.back(), ctx);
     ctx.keep("match_left", ml);
     ctx.keep("match_right", mr);
+    // Memory: drop every tensor the rest of the pass does not read, so the
+    // arena can reuse it (the right image's features and stems; S: stems and
+    // 1/32; M: x32; L: x16, x32, stems but stem_2).
+    fr.clear();
+    sr.clear();
+    switch (cfg_.variant) {
+      case Variant::S: sl.clear(), fl[4] = Tensor(); break;
+      case Variant::M: sl.resize(1), fl[3] = Tensor(); break;
+      case Variant::L: sl.resize(1), fl[2] = Tensor(), fl[3] = Tensor(); break;
+    }
 
     Tensor att, f2, f0;
     if (S) {
@@ -105,15 +128,18 @@ class EsmStereoNet {
 
     stage_timer.stop();
 
-    // Cost volume and aggregation.
+    // Cost volume and aggregation. The volume is built in chunks straight
+    // into the stem conv's input (model/cost.h), so the cost-volume stage
+    // includes the stem and agg convs; the whole raw volume is built only
+    // to record it as a stage.
+    if (ctx.keeping()) ctx.keep("volume", cost_.volume(ml, mr, ctx));
     Profiler::Scope volume_timer(ctx.profiler, kStageCostVolume, true);
-    Tensor vol = cost_.volume(ml, mr, ctx);
+    Tensor v = cost_.forward(ml, mr, att, ctx);
+    ml = mr = att = Tensor();
     volume_timer.stop();
-    ctx.keep("volume", vol);
-    Profiler::Scope agg_timer(ctx.profiler, kStageAggregation, true);
-    Tensor v = cost_.forward(vol, att, ctx);
     ctx.keep("volume_agg", v);
-    Tensor cost = aggregation_.forward(v, ctx);
+    Profiler::Scope agg_timer(ctx.profiler, kStageAggregation, true);
+    Tensor cost = aggregation_.forward(std::move(v), ctx);
     ctx.keep("cost", cost);
 
     // Initial disparity [1, 1, h, w].
@@ -126,6 +152,7 @@ class EsmStereoNet {
     } else {
       ops::regression_weighted(cost.reshape(c4), init);
     }
+    cost = Tensor();
     ctx.keep("init_disp", init);
     if (opt.init_disp.defined()) {
       ESM_REQUIRE(opt.init_disp.shape() == init.shape(), ErrorCode::ShapeMismatch, "init_disp override has shape ",
@@ -143,23 +170,28 @@ class EsmStereoNet {
     }
 
     // ESM steps, wired per variant (follow the shapes, not the reference's argument names).
-    std::vector<EsmStepFeatures> wires;
+    std::array<EsmStepFeatures, 3> wires;
+    std::size_t steps = 0;
     switch (cfg_.variant) {
       case Variant::L:  // fl = [x4, x8, x16, x32]
-        wires = {{fl[0], fl[1], fl[0]}, {sl[0], fl[0], sl[0]}};
+        wires[0] = {fl[0], fl[1], fl[0]}, wires[1] = {sl[0], fl[0], sl[0]}, steps = 2;
         break;
       case Variant::M:  // fl = [x4, x8, x16, x32]
-        wires = {{fl[1], fl[2], fl[1]}, {fl[0], fl[1], fl[0]}, {sl[0], fl[0], sl[0]}};
+        wires[0] = {fl[1], fl[2], fl[1]}, wires[1] = {fl[0], fl[1], fl[0]}, wires[2] = {sl[0], fl[0], sl[0]};
+        steps = 3;
         break;
       case Variant::S:  // fl = [x2, x4, x8, x16, x32]
-        wires = {{f2, f2, fl[2]}, {fl[1], fl[1], f0}};
+        wires[0] = {f2, f2, fl[2]}, wires[1] = {fl[1], fl[1], f0}, steps = 2;
         break;
     }
-    ESM_CHECK(wires.size() == upsample_.num_steps());
-    Tensor d = init;
-    for (std::size_t i = 0; i < wires.size(); ++i) {
-      const std::string name = "esm" + std::to_string(i + 1);
+    ESM_CHECK(steps == upsample_.num_steps());
+    fl.clear(), sl.clear(), f2 = f0 = Tensor();  // now held by `wires` only: each step's features die after it
+    Tensor d = std::move(init);
+    for (std::size_t i = 0; i < steps; ++i) {
+      static const char* const kNames[3] = {"esm1", "esm2", "esm3"};
+      const std::string name = kNames[i];
       d = upsample_.step(i).forward(d, wires[i], name, ctx);
+      wires[i] = EsmStepFeatures();
       ctx.keep(name + "_disp", d);
     }
 

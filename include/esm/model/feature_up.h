@@ -59,9 +59,16 @@ class FeatUp {
 
   // f = [x2, x4, x8, x16, x32] -> [x4, x8, x16, x32].
   std::vector<Tensor> forward(const std::vector<Tensor>& f, const RunContext& ctx) const {
+    std::vector<Tensor> out = f;
+    forward_in_place(out, ctx);
+    return out;
+  }
+  // The same in place: f = [x2, x4, x8, x16, x32] becomes [x4, x8, x16, x32]
+  // (no allocation besides the activations).
+  void forward_in_place(std::vector<Tensor>& f, const RunContext& ctx) const {
     ESM_REQUIRE(f.size() == 5, ErrorCode::InvalidArgument, "FeatUp expects 5 backbone features, got ", f.size());
     Tensor x4 = f[1], x8 = f[2], x16 = f[3];
-    const Tensor& x32 = f[4];
+    const Tensor x32 = f[4];
     x16 = d32_16_.forward(x32, x16, ctx);
     x8 = d16_8_.forward(x16, x8, ctx);
     if (cv_scale_ == 8) x8 = conv8_.forward(x8, ctx);
@@ -69,7 +76,8 @@ class FeatUp {
       x4 = d8_4_.forward(x8, x4, ctx);
       x4 = conv4_.forward(x4, ctx);
     }
-    return {x4, x8, x16, x32};
+    f[0] = x4, f[1] = x8, f[2] = x16, f[3] = x32;
+    f.pop_back();
   }
 
  private:

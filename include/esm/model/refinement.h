@@ -11,6 +11,9 @@
 #error "include <esm/esm.h>, not esm/model/refinement.h directly"
 #endif
 
+#include <algorithm>
+#include <cstring>
+#include <initializer_list>
 #include <string>
 
 namespace esm {
@@ -33,20 +36,70 @@ class UpRefinement {
 
   // disp [1, 1, H, W], f1 [1, cf1, H/4, W/4], f2 [1, cf2, H/2, W/2] -> [1, 1, H, W].
   Tensor forward(const Tensor& disp, const Tensor& f1, const Tensor& f2, const RunContext& ctx) const {
+    // Each intermediate is dropped after its last use (the arena reuses its memory).
     Tensor c1 = conv1_.forward(disp, ctx);
     Tensor c2 = conv2_.forward(c1, ctx);
     Tensor c3 = conv3_.forward(c2, ctx);
     Tensor up3 = conv3_up_.forward(c3, ctx);
+    c3 = Tensor();
     ESM_REQUIRE(up3.dim(2) >= c2.dim(2) && up3.dim(3) >= c2.dim(3), ErrorCode::ShapeMismatch,
                 "up_refinement: upsampled ", up3.shape().str(), " smaller than ", c2.shape().str());
     up3 = crop_origin(up3, Shape{up3.dim(0), up3.dim(1), c2.dim(2), c2.dim(3)}, ctx);
-    c2 = agg0_.forward(cat_channels({up3, c2, f1}, ctx), ctx);
-    Tensor up2 = conv2_up_.forward(c2, ctx);
-    c1 = agg1_.forward(cat_channels({up2, c1, f2}, ctx), ctx);
-    return conv1_up_.forward(c1, ctx);
+    Tensor a2 = agg_of_cat(agg0_, {up3, c2, f1}, ctx);
+    up3 = c2 = Tensor();
+    Tensor up2 = conv2_up_.forward(a2, ctx);
+    a2 = Tensor();
+    Tensor a1 = agg_of_cat(agg1_, {up2, c1, f2}, ctx);
+    up2 = c1 = Tensor();
+    return conv1_up_.forward(a1, ctx);
   }
 
+  // A concatenation above this many floats (8 MiB) is never made whole (see agg_of_cat).
+  static constexpr int64_t kBandFloats = int64_t(2) << 20;
+
  private:
+  // agg(cat(xs)), agg's first layer a 1x1 conv (stride 1, no padding), xs
+  // [1, Ci, H, W]. A large concatenation (S's full-resolution step: 56
+  // channels at 1/2, 27 MB at KITTI size) is built and fed to the 1x1 conv
+  // in equal bands of rows, each band's output copied into the whole
+  // output: the 1x1 conv sees each pixel on its own, so every output element
+  // is computed as from the whole concatenation.
+  static Tensor agg_of_cat(const ConvSeq& agg, std::initializer_list<Tensor> xs, const RunContext& ctx) {
+    const ConvLayer& pw = agg.layers.at(0);
+    ESM_CHECK(pw.kind == ConvKind::Conv2d && pw.geom.kernel == 1 && pw.geom.stride == 1 && pw.geom.padding == 0);
+    const Tensor& x0 = *xs.begin();
+    const int64_t H = x0.dim(2), W = x0.dim(3);
+    int64_t C = 0;
+    for (const Tensor& x : xs) {
+      ESM_REQUIRE(x.rank() == 4 && x.dim(0) == 1 && x.dim(2) == H && x.dim(3) == W, ErrorCode::ShapeMismatch,
+                  "up_refinement: concatenation of ", x.shape().str(), " and ", x0.shape().str());
+      C += x.dim(1);
+    }
+    if (C * H * W <= kBandFloats || H < 2) return agg.forward(cat_channels(xs, ctx), ctx);
+    const int64_t cout = pw.out_channels();
+    const int64_t nbands = std::min(H, (C * H * W + kBandFloats - 1) / kBandFloats);
+    const int64_t rows = (H + nbands - 1) / nbands;
+    Tensor y = ctx.alloc_uninit(Shape{1, cout, H, W});
+    for (int64_t r0 = 0; r0 < H; r0 += rows) {
+      const int64_t n = std::min(rows, H - r0);
+      Tensor band = ctx.alloc_uninit(Shape{1, C, n, W});  // cat(xs)[:, :, r0 : r0 + n]
+      float* pb = band.data<float>();
+      for (const Tensor& x : xs)
+        for (int64_t c = 0; c < x.dim(1); ++c, pb += n * W)
+          std::memcpy(pb, x.data<float>() + (c * H + r0) * W, sizeof(float) * static_cast<std::size_t>(n * W));
+      Tensor yb = ctx.alloc_uninit(Shape{1, cout, n, W});
+      {
+        Profiler::Scope timer(ctx.profiler, pw.name, false, ctx.profiler ? pw.macs(band.shape()) : 0);
+        pw.run(band, yb);
+      }
+      for (int64_t c = 0; c < cout; ++c)
+        std::memcpy(y.data<float>() + (c * H + r0) * W, yb.data<float>() + c * n * W,
+                    sizeof(float) * static_cast<std::size_t>(n * W));
+    }
+    for (std::size_t i = 1; i < agg.layers.size(); ++i) y = agg.layers[i].forward(y, ctx);
+    return y;
+  }
+
   ConvSeq conv1_, conv2_, conv3_, agg0_, agg1_;
   ConvLayer conv3_up_, conv2_up_, conv1_up_;
 };

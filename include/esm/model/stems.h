@@ -42,12 +42,17 @@ class Stems {
   // [stem_2, stem_4, ...] of one image.
   std::vector<Tensor> forward(const Tensor& img, const RunContext& ctx) const {
     std::vector<Tensor> out;
+    forward(img, ctx, out);
+    return out;
+  }
+  // The same into `out` (cleared first; a reused vector allocates nothing).
+  void forward(const Tensor& img, const RunContext& ctx, std::vector<Tensor>& out) const {
+    out.clear();
     Tensor x = img;
     for (auto& s : stems_) {
       x = s.forward(x, ctx);
       out.push_back(x);
     }
-    return out;
   }
 
  private:

@@ -93,6 +93,44 @@ inline Tensor concat_ref(const std::vector<Tensor>& xs, const ConcatParams& p) {
   return y;
 }
 
+// The same as concat_ref over xs[0 .. n), without allocating (checks included).
+inline void concat(const Tensor* xs, std::size_t n, Tensor& y, const ConcatParams& p = {}) {
+  ESM_REQUIRE(n > 0, ErrorCode::InvalidArgument, "concat: xs is empty");
+  for (std::size_t i = 0; i < n; ++i)
+    ESM_REQUIRE(xs[i].defined(), ErrorCode::InvalidArgument, "concat: xs[", i, "] is undefined");
+  const int rank = xs[0].rank();
+  ESM_REQUIRE(rank >= 1, ErrorCode::InvalidArgument, "concat: xs[0] has no shape");
+  const int d = detail::concat_dim(p.dim, rank);
+  Shape out = xs[0].shape();
+  int64_t total = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    ESM_REQUIRE(xs[i].rank() == rank, ErrorCode::ShapeMismatch, "concat: xs[", i, "] has rank ", xs[i].rank(),
+                ", xs[0] has rank ", rank);
+    for (int k = 0; k < rank; ++k)
+      ESM_REQUIRE(k == d || xs[i].dim(k) == xs[0].dim(k), ErrorCode::ShapeMismatch, "concat: xs[", i,
+                  "] has shape ", xs[i].shape().str(), ", which differs from xs[0] ", xs[0].shape().str(),
+                  " outside dim ", d);
+    total += xs[i].dim(d);
+    require_f32(xs[i], rank, "concat", "an input");
+  }
+  out[d] = total;
+  require_out(y, out, "concat");
+  int64_t outer = 1, inner = 1;
+  for (int k = 0; k < d; ++k) outer *= out[k];
+  for (int k = d + 1; k < out.rank(); ++k) inner *= out[k];
+  const int64_t out_block = out[d] * inner;
+  float* py = y.data<float>();
+  int64_t offset = 0;  // elements along dim already written, times inner
+  for (std::size_t i = 0; i < n; ++i) {
+    const int64_t block = xs[i].dim(d) * inner;
+    const float* px = xs[i].data<float>();
+    if (block > 0)
+      for (int64_t o = 0; o < outer; ++o)
+        std::memcpy(py + o * out_block + offset, px + o * block, static_cast<std::size_t>(block) * sizeof(float));
+    offset += block;
+  }
+}
+
 // Dispatch entry point (today: the reference path).
 inline void concat(const std::vector<Tensor>& xs, Tensor& y, const ConcatParams& p = {}) { concat_ref(xs, y, p); }
 

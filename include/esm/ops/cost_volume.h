@@ -13,6 +13,7 @@
 #error "include <esm/esm.h>, not esm/ops/cost_volume.h directly"
 #endif
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -92,30 +93,47 @@ inline Tensor gwc_volume_ref(const Tensor& fl, const Tensor& fr, const GwcVolume
 // channel order, one rounding, then / Cg) reorganised so that it vectorises:
 // one task per (n, g, d) plane (OpenMP), per row a double accumulator row
 // over x, channels outermost. Bit-identical to gwc_volume_ref.
-inline void gwc_volume_fast(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
+//
+// gwc_volume_slices computes only the disparities d0 .. d0 + nd - 1 into
+// y [N, G, nd, H, W] (slice j holds disparity d0 + j; a disparity outside
+// [0, max_disp) gives zeros, as the zero padding of a following 3-d conv
+// along D): the cost stem builds the volume a few slices at a time straight
+// into its convolution's input, so the whole volume is never stored.
+inline void gwc_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int64_t d0, const GwcVolumeParams& p) {
   require_f32(fl, 4, "gwc_volume", "fl");
   require_f32(fr, 4, "gwc_volume", "fr");
-  const Shape out = gwc_volume_output_shape(fl.shape(), fr.shape(), p);
-  require_out(y, out, "gwc_volume");
+  const Shape full = gwc_volume_output_shape(fl.shape(), fr.shape(), p);
+  require_f32(y, 5, "gwc_volume", "y");
+  const int64_t nd = y.dim(2);
+  ESM_REQUIRE(y.dim(0) == full[0] && y.dim(1) == full[1] && y.dim(3) == full[3] && y.dim(4) == full[4],
+              ErrorCode::ShapeMismatch, "gwc_volume: slices output has shape ", y.shape().str(), ", expected ",
+              Shape{full[0], full[1], nd, full[3], full[4]}.str());
   const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3);
   const int64_t G = p.groups, Cg = C / G, D = p.max_disp, HW = H * W;
   const float* pl = fl.data<float>();
   const float* pr = fr.data<float>();
   float* py = y.data<float>();
-  const int64_t planes = N * G * D;
+  const int64_t planes = N * G * nd;
 #if defined(_OPENMP)
 #pragma omp parallel if (planes * HW * Cg >= (int64_t(1) << 16))
 #endif
   {
-    std::vector<double> acc(static_cast<std::size_t>(W > 0 ? W : 1));
+    // This thread's accumulator row (kept between calls: no allocation in steady state).
+    thread_local std::vector<double> acc;
+    if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1)
 #endif
     for (int64_t t = 0; t < planes; ++t) {
-      const int64_t d = t % D, g = (t / D) % G, n = t / (D * G);
+      const int64_t j = t % nd, g = (t / nd) % G, n = t / (nd * G);
+      const int64_t d = d0 + j;
+      float* V = py + t * HW;
+      if (d < 0 || d >= D) {
+        std::fill(V, V + HW, 0.0f);
+        continue;
+      }
       const float* L = pl + (n * C + g * Cg) * HW;
       const float* R = pr + (n * C + g * Cg) * HW;
-      float* V = py + t * HW;
       const int64_t x0 = d < W ? d : W, nx = W - x0;
       double* a = acc.data();
       for (int64_t h = 0; h < H; ++h) {
@@ -135,6 +153,11 @@ inline void gwc_volume_fast(const Tensor& fl, const Tensor& fr, Tensor& y, const
       }
     }
   }
+}
+
+inline void gwc_volume_fast(const Tensor& fl, const Tensor& fr, Tensor& y, const GwcVolumeParams& p) {
+  require_out(y, gwc_volume_output_shape(fl.shape(), fr.shape(), p), "gwc_volume");
+  gwc_volume_slices(fl, fr, y, 0, p);
 }
 
 // Dispatch entry point: the fast path (gwc_volume_ref is the specification).
@@ -205,9 +228,59 @@ inline Tensor norm_corr_volume_ref(const Tensor& fl, const Tensor& fr, const Nor
   return y;
 }
 
-// Dispatch entry point (today: the reference path).
+// Disparities d0 .. d0 + nd - 1 only, into y [N, 1, nd, H, W] (zeros for a
+// disparity outside [0, max_disp)), with the reference's arithmetic
+// (bit-identical to the matching slices of norm_corr_volume_ref). The
+// normalised features live in this thread's scratch, kept between calls.
+inline void norm_corr_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int64_t d0,
+                                    const NormCorrVolumeParams& p) {
+  require_f32(fl, 4, "norm_corr_volume", "fl");
+  require_f32(fr, 4, "norm_corr_volume", "fr");
+  const Shape full = norm_corr_volume_output_shape(fl.shape(), fr.shape(), p);
+  require_f32(y, 5, "norm_corr_volume", "y");
+  const int64_t nd = y.dim(2);
+  ESM_REQUIRE(y.dim(0) == full[0] && y.dim(1) == 1 && y.dim(3) == full[3] && y.dim(4) == full[4],
+              ErrorCode::ShapeMismatch, "norm_corr_volume: slices output has shape ", y.shape().str(), ", expected ",
+              Shape{full[0], 1, nd, full[3], full[4]}.str());
+  const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3), D = p.max_disp, HW = H * W;
+  thread_local std::vector<float> nl, nr;
+  if (nl.size() < static_cast<std::size_t>(C * HW)) {
+    nl.resize(static_cast<std::size_t>(C * HW));
+    nr.resize(static_cast<std::size_t>(C * HW));
+  }
+  float* py = y.data<float>();
+  for (int64_t n = 0; n < N; ++n) {
+    detail::normalize_pixels(fl.data<float>() + n * C * HW, C, HW, p.eps, nl.data());
+    detail::normalize_pixels(fr.data<float>() + n * C * HW, C, HW, p.eps, nr.data());
+    for (int64_t j = 0; j < nd; ++j) {
+      const int64_t d = d0 + j;
+      float* V = py + (n * nd + j) * HW;
+      if (d < 0 || d >= D) {
+        std::fill(V, V + HW, 0.0f);
+        continue;
+      }
+      for (int64_t h = 0; h < H; ++h)
+        for (int64_t x = 0; x < W; ++x) {
+          if (x < d) {
+            V[h * W + x] = 0.0f;
+            continue;
+          }
+          double s = 0.0;
+          for (int64_t c = 0; c < C; ++c) {
+            const float prod = nl[static_cast<std::size_t>(c * HW + h * W + x)] *
+                               nr[static_cast<std::size_t>(c * HW + h * W + x - d)];
+            s += prod;
+          }
+          V[h * W + x] = static_cast<float>(s) / static_cast<float>(C);
+        }
+    }
+  }
+}
+
+// Dispatch entry point: the reference's arithmetic, without per-call allocations.
 inline void norm_corr_volume(const Tensor& fl, const Tensor& fr, Tensor& y, const NormCorrVolumeParams& p) {
-  norm_corr_volume_ref(fl, fr, y, p);
+  require_out(y, norm_corr_volume_output_shape(fl.shape(), fr.shape(), p), "norm_corr_volume");
+  norm_corr_volume_slices(fl, fr, y, 0, p);
 }
 
 inline Tensor norm_corr_volume(const Tensor& fl, const Tensor& fr, const NormCorrVolumeParams& p) {

@@ -219,7 +219,9 @@ template <typename F>
 inline void topk_for_each_pixel(const Tensor& cost, F f) {
   const int64_t N = cost.dim(0), D = cost.dim(1), HW = cost.dim(2) * cost.dim(3);
   const float* pc = cost.data<float>();
-  std::vector<SortItem> a(static_cast<std::size_t>(D));
+  thread_local std::vector<SortItem> tl_a;  // kept between calls: no allocation in steady state
+  std::vector<SortItem>& a = tl_a;
+  a.resize(static_cast<std::size_t>(D));
   for (int64_t n = 0; n < N; ++n)
     for (int64_t i = 0; i < HW; ++i) {
       const float* c = pc + n * D * HW + i;
@@ -239,7 +241,9 @@ inline void regression_topk_ref(const Tensor& cost, Tensor& y, const TopkRegress
   const int64_t HW = out[2] * out[3];
   const int k = p.k;
   float* py = y.data<float>();
-  std::vector<float> e(static_cast<std::size_t>(k));
+  thread_local std::vector<float> tl_e;  // kept between calls: no allocation in steady state
+  std::vector<float>& e = tl_e;
+  e.assign(static_cast<std::size_t>(k), 0.0f);
   detail::topk_for_each_pixel(cost, [&](int64_t n, int64_t i, const detail::SortItem* a) {
     float m = a[0].v;  // softmax: exp(v - max) / sum
     for (int j = 1; j < k; ++j) m = std::max(m, a[j].v);

@@ -60,8 +60,8 @@ inline float resize_axis_scale(int64_t in, int64_t out, double scale_factor) {
                             : static_cast<float>(in) / static_cast<float>(out);
 }
 
-inline ResizeAxis resize_axis(int64_t in, int64_t out, double scale_factor, ResizeMode mode) {
-  ResizeAxis a;
+// Fills `a` (its vectors keep their storage: a reused ResizeAxis allocates nothing in steady state).
+inline void resize_axis_into(ResizeAxis& a, int64_t in, int64_t out, double scale_factor, ResizeMode mode) {
   const std::size_t n = static_cast<std::size_t>(out);
   a.i0.resize(n);
   a.i1.resize(n);
@@ -95,6 +95,11 @@ inline ResizeAxis resize_axis(int64_t in, int64_t out, double scale_factor, Resi
       a.l0[k] = 1.0f - l1;
     }
   }
+}
+
+inline ResizeAxis resize_axis(int64_t in, int64_t out, double scale_factor, ResizeMode mode) {
+  ResizeAxis a;
+  resize_axis_into(a, in, out, scale_factor, mode);
   return a;
 }
 
@@ -106,8 +111,11 @@ inline void resize_impl(const Tensor& x, Tensor& y, double sf_h, double sf_w, Re
   // PyTorch takes its channels-last kernel when x is also channels-last
   // contiguous, i.e. C == 1 (every disparity map) or H == W == 1.
   const bool channels_last = x.dim(1) == 1 || H * W == 1;
-  const ResizeAxis ah = resize_axis(H, OH, sf_h, mode);
-  const ResizeAxis aw = resize_axis(W, OW, sf_w, mode);
+  thread_local ResizeAxis tl_ah, tl_aw;  // this thread's, reused (named through references below)
+  resize_axis_into(tl_ah, H, OH, sf_h, mode);
+  resize_axis_into(tl_aw, W, OW, sf_w, mode);
+  const ResizeAxis& ah = tl_ah;
+  const ResizeAxis& aw = tl_aw;
   const float* px = x.data<float>();
   float* py = y.data<float>();
   const int64_t rows = NC * OH;

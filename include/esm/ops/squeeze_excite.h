@@ -134,8 +134,15 @@ inline void squeeze_excite_fast(const Tensor& x, const Tensor& w_reduce, const T
   float* py = y.data<float>();
   const int64_t NC = N * C;
   const bool par = NC * HW >= (int64_t(1) << 16);
-  std::vector<float> mean(static_cast<std::size_t>(NC)), gate(static_cast<std::size_t>(NC)),
-      hidden(static_cast<std::size_t>(R));
+  // This thread's vectors, kept between calls (no allocation in steady state);
+  // named through references, which the parallel loops share.
+  thread_local std::vector<float> tl_mean, tl_gate, tl_hidden;
+  std::vector<float>& mean = tl_mean;
+  std::vector<float>& gate = tl_gate;
+  std::vector<float>& hidden = tl_hidden;
+  mean.assign(static_cast<std::size_t>(NC), 0.0f);
+  gate.assign(static_cast<std::size_t>(NC), 0.0f);
+  hidden.assign(static_cast<std::size_t>(R), 0.0f);
   (void)par;
 #if defined(_OPENMP)
 #pragma omp parallel for schedule(static) if (par)

@@ -13,7 +13,7 @@
 //                     tap (ci, a, i, j) is one constant offset and output
 //                     rows are contiguous runs: the GEMM needs no im2col.
 //                     The copy is the size of the padded input, made in
-//                     chunks of output slices/rows above 64 MiB.
+//                     chunks of output slices/rows above 8 MiB.
 //   conv_transpose_phase  transposed convs by sub-pixel decomposition: the
 //                     outputs o = s*u + rho of each stride phase rho form a
 //                     stride-1 correlation of the padded input with the taps
@@ -150,7 +150,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   const bool padded = g.pad[0] > 0 || g.pad[1] > 0 || g.pad[2] > 0;
   const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
   float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
-  GemmConv c;
+  GemmConv& c = GemmConv::workspace(0);  // this thread's, reused: no allocation in steady state
   c.N = g.n, c.G = G, c.cout_g = cout_g;
   c.X = x;
   c.x_len = g.n * g.cin * P;
@@ -158,7 +158,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   c.Y = y;
   c.bias = bias;
   c.act = act;
-  GemmPhase ph;
+  GemmPhase& ph = c.add_phase();
   ph.K = K;
   ph.koff.resize(static_cast<std::size_t>(K));
   for (int64_t k = 0; k < K; ++k) ph.koff[static_cast<std::size_t>(k)] = k * P;
@@ -174,7 +174,6 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
     ph.UD = g.in[0], ph.UH = g.in[1], ph.UW = g.in[2];
     ph.rd = g.pad[0], ph.rh = g.pad[1], ph.rw = g.pad[2];
   }
-  c.phases.push_back(std::move(ph));
   const int64_t nborder = padded ? g.n * g.cout : 0;
   const int64_t OD = g.out[0], OH = g.out[1], OW = g.out[2];
   run_gemm_conv(c, G * panels + nborder, [&](int64_t i) {
@@ -204,10 +203,11 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
 }
 
 // The phase-split copy is made for at most this many floats at a time
-// (64 MiB): larger problems (L's cost-volume convs: 200 MB) are run in
-// chunks of output slices (3-d: depth, 2-d: rows), each with the input
-// window it needs, so the scratch memory stays bounded.
-constexpr int64_t kMaxPhaseBufferFloats = int64_t(16) << 20;
+// (8 MiB): larger problems (L's cost-volume convs: 46 MB inputs, S's
+// full-resolution ESM convs: 15 MB) are run in chunks of output slices
+// (3-d: depth, 2-d: rows), each with the input window it needs, so the
+// scratch memory (kept per thread) stays small next to the activations.
+constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 
 // Any forward convolution, on the phase-split padded copy of x.
 inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
@@ -246,7 +246,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     const int64_t slack = kNR + b.Lc[2] + 64;
     float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
     std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
-    GemmConv c;
+    GemmConv& c = GemmConv::workspace(1);  // this thread's, reused: no allocation in steady state
     c.N = g.n, c.G = G, c.cout_g = cout_g;
     c.X = buf;
     c.x_len = planes * plane + slack;
@@ -257,7 +257,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
     c.bias = bias;
     c.act = act;
-    GemmPhase ph;
+    GemmPhase& ph = c.add_phase();
     ph.K = K;
     ph.koff.resize(static_cast<std::size_t>(K));
     for (int64_t ci = 0; ci < cin_g; ++ci)
@@ -277,7 +277,6 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
     if (cd == 0) ph.UD = n_out, ph.rd = o0;
     else ph.UH = n_out, ph.rh = o0;
-    c.phases.push_back(std::move(ph));
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t nfill = planes * b.rows_per_channel();
     const int64_t npack = o0 == 0 ? G * panels : 0;
@@ -303,13 +302,18 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
   struct Tap {
     int64_t k, e;
   };
-  // taps[d][rho], U[d][rho]
-  std::vector<std::vector<Tap>> taps[3];
-  std::vector<int64_t> U[3];
+  // taps[d][rho], U[d][rho]: this thread's, kept between calls (no allocation
+  // in steady state), named through references (the prep lambda runs on the
+  // parallel region's threads).
+  thread_local std::vector<std::vector<Tap>> tl_taps[3];
+  thread_local std::vector<int64_t> tl_U[3];
+  std::vector<std::vector<Tap>>* taps = tl_taps;
+  std::vector<int64_t>* U = tl_U;
   int64_t PL[3] = {0, 0, 0}, PR[3] = {0, 0, 0};
   for (int d = 0; d < 3; ++d) {
     const int64_t s = g.stride[d], p = g.pad[d], dl = g.dil[d], in = g.in[d], out = g.out[d];
-    taps[d].resize(static_cast<std::size_t>(s));
+    if (taps[d].size() < static_cast<std::size_t>(s)) taps[d].resize(static_cast<std::size_t>(s));
+    for (auto& t : taps[d]) t.clear();
     U[d].assign(static_cast<std::size_t>(s), 0);
     for (int64_t rho = 0; rho < s; ++rho) {
       const int64_t u = rho < out ? ceil_div(out - rho, s) : 0;
@@ -339,7 +343,7 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
   float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
   std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
 
-  GemmConv c;
+  GemmConv& c = GemmConv::workspace(2);  // this thread's, reused: no allocation in steady state
   c.N = g.n, c.G = G, c.cout_g = cout_g;
   c.X = buf;
   c.x_len = planes * plane + slack;
@@ -368,45 +372,53 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
     int64_t K, T, g, panel;
     const int64_t* widx;
   };
-  std::vector<PackItem> items;
-  std::vector<std::vector<int64_t>> widx_all;
-  widx_all.reserve(static_cast<std::size_t>(g.stride[0] * g.stride[1] * g.stride[2]));
+  thread_local std::vector<PackItem> tl_items;
+  thread_local std::vector<std::vector<int64_t>> tl_widx;  // per phase: weight tap of each phase tap
+  std::vector<PackItem>& items = tl_items;
+  std::vector<std::vector<int64_t>>& widx_all = tl_widx;
+  items.clear();
+  const std::size_t nph = static_cast<std::size_t>(g.stride[0] * g.stride[1] * g.stride[2]);
+  if (widx_all.size() < nph) widx_all.resize(nph);  // sized before any pointer into it is taken
+  std::size_t phase_index = 0;
   for (int64_t r0 = 0; r0 < g.stride[0]; ++r0)
     for (int64_t r1 = 0; r1 < g.stride[1]; ++r1)
       for (int64_t r2 = 0; r2 < g.stride[2]; ++r2) {
         const auto& t0 = taps[0][static_cast<std::size_t>(r0)];
         const auto& t1 = taps[1][static_cast<std::size_t>(r1)];
         const auto& t2 = taps[2][static_cast<std::size_t>(r2)];
-        GemmPhase ph;
-        ph.UD = U[0][static_cast<std::size_t>(r0)];
-        ph.UH = U[1][static_cast<std::size_t>(r1)];
-        ph.UW = U[2][static_cast<std::size_t>(r2)];
-        ph.rd = r0, ph.rh = r1, ph.rw = r2;
+        const int64_t UD = U[0][static_cast<std::size_t>(r0)];
+        const int64_t UH = U[1][static_cast<std::size_t>(r1)];
+        const int64_t UW = U[2][static_cast<std::size_t>(r2)];
         const int64_t n0 = int64_t(t0.size()), n1 = int64_t(t1.size()), n2 = int64_t(t2.size());
-        const int64_t T = n0 * n1 * n2;
-        ph.K = cin_g * T;
-        ph.koff.resize(static_cast<std::size_t>(ph.K));
-        std::vector<int64_t> widx(static_cast<std::size_t>(T));
-        for (int64_t a = 0; a < n0; ++a)
-          for (int64_t i = 0; i < n1; ++i)
-            for (int64_t j = 0; j < n2; ++j) {
-              const int64_t t = (a * n1 + i) * n2 + j;
-              const Tap& A0 = t0[static_cast<std::size_t>(a)];
-              const Tap& A1 = t1[static_cast<std::size_t>(i)];
-              const Tap& A2 = t2[static_cast<std::size_t>(j)];
-              widx[static_cast<std::size_t>(t)] = (A0.k * g.k[1] + A1.k) * g.k[2] + A2.k;
-              const int64_t base = ((A0.e + PL[0]) * b.Lc[1] + (A1.e + PL[1])) * b.Lc[2] + (A2.e + PL[2]);
-              for (int64_t ci = 0; ci < cin_g; ++ci) ph.koff[static_cast<std::size_t>(ci * T + t)] = ci * plane + base;
-            }
-        ph.A = Ap + pack_off;
-        ph.a_group_stride = packed_weights_size(cout_g, ph.K);
-        widx_all.push_back(std::move(widx));
-        if (ph.K > 0 && ph.UD > 0 && ph.UH > 0 && ph.UW > 0)
-          for (int64_t gg = 0; gg < G; ++gg)
-            for (int64_t p = 0; p < ceil_div(cout_g, kMR); ++p)
-              items.push_back(PackItem{Ap + pack_off + gg * ph.a_group_stride, ph.K, T, gg, p, widx_all.back().data()});
-        pack_off += G * ph.a_group_stride;
-        if (ph.UD > 0 && ph.UH > 0 && ph.UW > 0) c.phases.push_back(std::move(ph));
+        const int64_t T = n0 * n1 * n2, K = cin_g * T;
+        const int64_t a_group_stride = packed_weights_size(cout_g, K);
+        std::vector<int64_t>& widx = widx_all[phase_index++];
+        widx.resize(static_cast<std::size_t>(T));
+        if (UD > 0 && UH > 0 && UW > 0) {
+          GemmPhase& ph = c.add_phase();
+          ph.UD = UD, ph.UH = UH, ph.UW = UW;
+          ph.rd = r0, ph.rh = r1, ph.rw = r2;
+          ph.K = K;
+          ph.koff.resize(static_cast<std::size_t>(K));
+          for (int64_t a = 0; a < n0; ++a)
+            for (int64_t i = 0; i < n1; ++i)
+              for (int64_t j = 0; j < n2; ++j) {
+                const int64_t t = (a * n1 + i) * n2 + j;
+                const Tap& A0 = t0[static_cast<std::size_t>(a)];
+                const Tap& A1 = t1[static_cast<std::size_t>(i)];
+                const Tap& A2 = t2[static_cast<std::size_t>(j)];
+                widx[static_cast<std::size_t>(t)] = (A0.k * g.k[1] + A1.k) * g.k[2] + A2.k;
+                const int64_t base = ((A0.e + PL[0]) * b.Lc[1] + (A1.e + PL[1])) * b.Lc[2] + (A2.e + PL[2]);
+                for (int64_t ci = 0; ci < cin_g; ++ci) ph.koff[static_cast<std::size_t>(ci * T + t)] = ci * plane + base;
+              }
+          ph.A = Ap + pack_off;
+          ph.a_group_stride = a_group_stride;
+          if (K > 0)
+            for (int64_t gg = 0; gg < G; ++gg)
+              for (int64_t p = 0; p < ceil_div(cout_g, kMR); ++p)
+                items.push_back(PackItem{Ap + pack_off + gg * a_group_stride, K, T, gg, p, widx.data()});
+        }
+        pack_off += G * a_group_stride;
       }
   const int64_t nfill = planes * b.rows_per_channel();
   run_gemm_conv(c, nfill + static_cast<int64_t>(items.size()), [&](int64_t i) {
@@ -491,7 +503,9 @@ inline void conv_depthwise2d(const float* x, const float* w, const float* bias, 
   const int64_t plane = b.plane();
   const int64_t slack = 4 * kW + b.Lc[2] + 64;
   const int64_t KH = g.k[1], KW = g.k[2], ntap = KH * KW;
-  std::vector<int64_t> toff(static_cast<std::size_t>(ntap));
+  thread_local std::vector<int64_t> tl_toff;  // kept between calls: no allocation in steady state
+  std::vector<int64_t>& toff = tl_toff;
+  toff.resize(static_cast<std::size_t>(ntap));
   for (int64_t i = 0; i < KH; ++i)
     for (int64_t j = 0; j < KW; ++j) {
       const int64_t ti = i * g.dil[1], tj = j * g.dil[2];

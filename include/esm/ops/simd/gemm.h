@@ -71,7 +71,35 @@ struct GemmConv {
   int64_t sd = 1, sh = 1, sw = 1;  // output strides of the phases (1 for forward convs)
   const float* bias = nullptr;     // [G*cout_g] or null
   Activation act = Activation::None;
+  // phases[0 .. num_phases): the problem's phases. The vector only grows, so
+  // a GemmConv reused call after call (a thread's workspace, see
+  // workspace()) keeps the phases' koff storage: no allocation in steady state.
   std::vector<GemmPhase> phases;
+  std::size_t num_phases = 0;
+
+  // Appends a phase (fields reset, koff emptied but its storage kept).
+  GemmPhase& add_phase() {
+    if (num_phases == phases.size()) phases.emplace_back();
+    GemmPhase& p = phases[num_phases++];
+    std::vector<int64_t> koff = std::move(p.koff);
+    p = GemmPhase();
+    p.koff = std::move(koff);
+    p.koff.clear();
+    return p;
+  }
+  // Resets every field to its default, keeping the phases' storage.
+  void clear() {
+    std::vector<GemmPhase> keep = std::move(phases);
+    *this = GemmConv();
+    phases = std::move(keep);
+  }
+  // This thread's reusable problem object number `slot` (one per call site,
+  // so that their phase counts stay stable), cleared.
+  static GemmConv& workspace(int slot) {
+    thread_local GemmConv ws[4];
+    ws[slot].clear();
+    return ws[slot];
+  }
 };
 
 inline int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
@@ -253,12 +281,22 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   // phases, then the q tiles: a 3-d conv's input slices (each used by KD
   // consecutive output slices) and a transposed conv's input region (used
   // by every stride phase) are re-read from L2, not from memory.
-  int64_t tiles_max = 0, ud_max = 0;  // over the phases
+  int64_t tiles_max = 0, ud_max = 0, k_max = 0;  // over the phases
   double macs = 0;
-  std::vector<int64_t> tiles_of(c.phases.size(), 0), koff_max(c.phases.size(), 0);
-  for (std::size_t i = 0; i < c.phases.size(); ++i) {
+  // This thread's per-call vectors, kept between calls (no allocation in
+  // steady state). Named through references: inside the parallel region a
+  // thread_local's name would mean each worker's own (empty) copy.
+  thread_local std::vector<int64_t> tl_tiles_of, tl_koff_max;
+  thread_local std::vector<GemmTask> tl_tasks;
+  std::vector<int64_t>& tiles_of = tl_tiles_of;
+  std::vector<int64_t>& koff_max = tl_koff_max;
+  std::vector<GemmTask>& tasks = tl_tasks;
+  tiles_of.assign(c.num_phases, 0);
+  koff_max.assign(c.num_phases, 0);
+  for (std::size_t i = 0; i < c.num_phases; ++i) {
     const GemmPhase& P = c.phases[i];
     for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
+    k_max = std::max(k_max, P.K);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
     tiles_of[i] = ceil_div(qlen, kNR);
@@ -276,7 +314,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   int64_t msplit = 1;
   if (qtasks * udsplit < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks * udsplit));
   const int64_t ppc = ceil_div(panels, msplit);
-  std::vector<GemmTask> tasks;
+  tasks.clear();
   tasks.reserve(static_cast<std::size_t>(qtasks * udsplit * msplit + 16));
   for (int64_t n = 0; n < c.N; ++n)
     for (int64_t g = 0; g < c.G; ++g)
@@ -286,7 +324,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             tasks.push_back(GemmTask{n, g, u0, std::min(ud_max, u0 + udc), t0, std::min(tiles_max, t0 + tpc), p0,
                                      std::min(panels, p0 + ppc)});
   const int64_t ntasks = static_cast<int64_t>(tasks.size());
-  const int64_t nphases = static_cast<int64_t>(c.phases.size());
+  const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
   const int64_t cout = c.G * c.cout_g;
   const bool parallel = macs >= kParallelMinMacs && nt > 1;
@@ -299,7 +337,11 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
 #pragma omp for schedule(static)
 #endif
     for (int64_t i = 0; i < nprep; ++i) prep(i);
-    thread_local Scratch packed;  // this thread's copy of a tail tile
+    // This thread's copy of a tail tile, sized here by every thread of the
+    // team (which thread gets the tail task varies): a repeated call then
+    // never grows it, on any thread.
+    thread_local Scratch packed;
+    packed.get(static_cast<std::size_t>(std::max<int64_t>(k_max, 1) * kNR));
     detail::TileSeg seg[kNR + 1];
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1)
@@ -377,7 +419,7 @@ inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64
   if (M <= 0 || N <= 0) return;
   thread_local Scratch pack;
   float* Ap = pack.get(static_cast<std::size_t>(packed_weights_size(M, K)));
-  GemmConv c;
+  GemmConv& c = GemmConv::workspace(3);
   c.N = 1, c.G = 1, c.cout_g = M;
   c.X = B;
   c.x_len = (K - 1) * ldb + N;
@@ -387,13 +429,12 @@ inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64
   c.OD = 1, c.OH = 1, c.OW = N;
   c.bias = bias;
   c.act = act;
-  GemmPhase P;
+  GemmPhase& P = c.add_phase();
   P.K = K;
   P.koff.resize(static_cast<std::size_t>(K));
   for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * ldb;
   P.A = Ap;
   P.UW = N;
-  c.phases.push_back(std::move(P));
   run_gemm_conv(c, ceil_div(M, kMR), [&](int64_t p) {
     pack_panel(Ap, M, K, p, [&](int64_t m, int64_t k) { return A[m * lda + k]; });
   });

@@ -1,0 +1,244 @@
+// Memory: the lifetime-planned activation arena (core/arena.h) and
+// allocation-free repeated inference (model/api.h "Buffers").
+//
+// - Heap allocations are counted by replacing the global operator new (every
+//   form; operator delete frees with std::free). Model::infer(left, right, d)
+//   at one size must make none on its second and third call (S-gwc with
+//   synthetic weights at a small size, for every variant too). Not counted:
+//   the OpenMP runtime's own bookkeeping (libgomp calls malloc directly).
+//   Kept stages (set_keep_stages) deep-copy every stage, so they allocate by
+//   design: checked only for identical outputs.
+// - The arena's blocks hold the live-activation peak, planned: reserved()
+//   is at least peak() (the most bytes live at once) and at most 1.25 x peak
+//   plus one block (the greedy plan's slack); the peak is a fraction of the
+//   bytes requested (memory is reused inside a run).
+// - Results do not depend on where tensors live: every run, planned or not,
+//   equals the run without an arena (every tensor a zero-filled allocation)
+//   bit for bit, and so does a run with stages kept.
+#include "support/model_golden.h"
+
+// The replaced operator delete frees with std::free what operator new got
+// from std::malloc / std::aligned_alloc: GCC cannot see that and warns.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic ignored "-Wmismatched-new-delete"
+#endif
+
+#include <atomic>
+#include <cstdlib>
+#include <cstring>
+#include <new>
+#include <vector>
+
+namespace {
+
+std::atomic<bool> g_counting{false};
+std::atomic<long> g_allocations{0};
+
+void* counted_alloc(std::size_t n, std::size_t align) {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (n == 0) n = 1;
+  if (align <= alignof(std::max_align_t)) return std::malloc(n);
+  return std::aligned_alloc(align, (n + align - 1) / align * align);
+}
+
+// Counts the operator-new calls of `f()`.
+template <typename F>
+long allocations_of(F&& f) {
+  g_allocations = 0;
+  g_counting = true;
+  f();
+  g_counting = false;
+  return g_allocations.load();
+}
+
+esm::Image pattern_image(int w, int h, int shift) {
+  esm::Image im;
+  im.width = w, im.height = h, im.channels = 3;
+  for (int y = 0; y < h; ++y)
+    for (int x = 0; x < w; ++x)
+      for (int c = 0; c < 3; ++c) im.pixels.push_back(static_cast<uint8_t>(((x + shift) * 7 + y * 13 + c * 50) % 256));
+  return im;
+}
+
+esm::Tensor pattern_tensor(const esm::Shape& s, uint64_t seed) {
+  esm::Tensor t = esm::Tensor::zeros(s);
+  float* p = t.data<float>();
+  for (int64_t i = 0; i < t.numel(); ++i) p[i] = esm::model::synthetic_u(esm::model::splitmix64_at(seed, uint64_t(i)));
+  return t;
+}
+
+bool bit_identical(const esm::Tensor& a, const esm::Tensor& b) {
+  if (a.shape() != b.shape()) return false;
+  const esm::Tensor ca = a.contiguous(), cb = b.contiguous();
+  return std::memcmp(ca.data<float>(), cb.data<float>(), sizeof(float) * static_cast<std::size_t>(a.numel())) == 0;
+}
+
+}  // namespace
+
+void* operator new(std::size_t n) {
+  void* p = counted_alloc(n, 0);
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+void* operator new[](std::size_t n) {
+  void* p = counted_alloc(n, 0);
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+void* operator new(std::size_t n, std::align_val_t a) {
+  void* p = counted_alloc(n, static_cast<std::size_t>(a));
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+void* operator new[](std::size_t n, std::align_val_t a) {
+  void* p = counted_alloc(n, static_cast<std::size_t>(a));
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+void* operator new(std::size_t n, const std::nothrow_t&) noexcept { return counted_alloc(n, 0); }
+void* operator new[](std::size_t n, const std::nothrow_t&) noexcept { return counted_alloc(n, 0); }
+void* operator new(std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept {
+  return counted_alloc(n, static_cast<std::size_t>(a));
+}
+void* operator new[](std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept {
+  return counted_alloc(n, static_cast<std::size_t>(a));
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+
+TEST_CASE("memory: the counting hook sees allocations") {
+  CHECK(allocations_of([] { std::vector<int> v(100); (void)v; }) == 1);
+  CHECK(allocations_of([] {}) == 0);
+}
+
+TEST_CASE("memory: repeated infer() at one size allocates nothing after the first") {
+  esm::Model m = esm::Model::synthetic(esm::model_config_from_name("S-gwc"), 2024);
+  const esm::Image l = pattern_image(100, 70, 0), r = pattern_image(100, 70, 5);  // padded to 128 x 96
+  esm::Disparity d;
+  m.infer(l, r, d);  // the unplanned run: the arena plans from it (and d gets its storage)
+  const std::vector<float> first = d.values;
+  const std::size_t arena = m.arena_bytes();
+  for (int call = 2; call <= 3; ++call) {
+    CAPTURE(call);
+    for (float& v : d.values) v = -1.0f;
+    CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
+    CHECK(d.values == first);
+  }
+  CHECK(m.arena_bytes() == arena);
+  const esm::Disparity d1{d.width, d.height, first};
+  // The value-returning infer() allocates only the result's storage.
+  esm::Disparity d4;
+  CHECK(allocations_of([&] { d4 = m.infer(l, r); }) == 1);
+  CHECK(d4.values == d1.values);
+}
+
+TEST_CASE("memory: every variant runs allocation-free after the first run") {
+  const esm::Image l = pattern_image(64, 64, 0), r = pattern_image(64, 64, 3);
+  for (const esm_test::Variant6& v : esm_test::kVariants) {
+    const std::string tag = v.tag;
+    CAPTURE(tag);
+    esm::Model m = esm::Model::synthetic(esm_test::config_of(v), 2024);
+    esm::Disparity d;
+    m.infer(l, r, d);
+    const std::vector<float> first = d.values;
+    CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
+    CHECK(d.values == first);
+  }
+}
+
+TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {
+  const esm::Tensor left = pattern_tensor({1, 3, 128, 192}, 1), right = pattern_tensor({1, 3, 128, 192}, 2);
+  for (const esm_test::Variant6& v : esm_test::kVariants) {
+    const std::string tag = v.tag;
+    CAPTURE(tag);
+    const esm::ModelConfig cfg = esm_test::config_of(v);
+    std::vector<std::pair<std::string, std::vector<int64_t>>> specs;
+    for (const esm::TensorSpec& s : esm::model::model_param_specs(cfg)) specs.emplace_back(s.name, s.shape.to_vector());
+    const esm::model::WeightStore ws(esm::model::synthetic_weights(specs, 2024));
+    const esm::model::EsmStereoNet net(ws, cfg);
+    const esm::Tensor want = net.forward(left, right, esm::model::RunContext());  // no arena
+    esm::Arena arena;
+    esm::model::RunContext ctx;
+    ctx.arena = &arena;
+    std::size_t reserved = 0, unplanned = 0, buffers = 0;
+    for (int pass = 0; pass < 3; ++pass) {
+      arena.reset();
+      const esm::Tensor got = net.forward(left, right, ctx);
+      CHECK(bit_identical(got, want));
+      arena.plan();
+      const std::size_t requested = arena.requested();
+      INFO("pass ", pass, ": peak ", arena.peak(), " reserved ", arena.reserved(), " requested ", requested);
+      CHECK(arena.peak() <= arena.reserved());
+      CHECK(static_cast<double>(arena.reserved()) <= 1.25 * static_cast<double>(arena.peak()) + double(1 << 20));
+      CHECK(static_cast<double>(arena.peak()) <= 0.5 * static_cast<double>(requested));
+      if (pass == 0) {
+        reserved = arena.reserved(), unplanned = arena.unplanned_allocations(), buffers = arena.region_buffers_created();
+      } else {  // planned runs: nothing new
+        CHECK(arena.reserved() == reserved);
+        CHECK(arena.unplanned_allocations() == unplanned);
+        CHECK(arena.region_buffers_created() == buffers);
+      }
+    }
+  }
+}
+
+TEST_CASE("memory: kept stages do not change the result") {
+  esm::Model m = esm::Model::synthetic(esm::model_config_from_name("S-gwc"), 2024);
+  const esm::Tensor left = pattern_tensor({1, 3, 128, 128}, 3), right = pattern_tensor({1, 3, 128, 128}, 4);
+  const esm::Tensor plain = m.infer_tensor(left, right);
+  m.set_keep_stages(true);
+  const esm::Tensor kept = m.infer_tensor(left, right);
+  CHECK(bit_identical(plain, kept));
+  CHECK(m.stages().count("volume") == 1);  // the raw volume, built only to be recorded
+  CHECK(m.stages().count("volume_stem") == 1);
+  m.set_keep_stages(false);
+  CHECK(bit_identical(m.infer_tensor(left, right), plain));
+}
+
+TEST_CASE("arena: planned places, reuse inside a run, and a fallback when a tensor lives longer") {
+  using esm::Tensor;
+  esm::Arena a(1024);  // requests of 4 KB: separate allocations while unplanned
+  auto fill = [](Tensor& t, float v) {
+    for (int64_t i = 0; i < t.numel(); ++i) t.data<float>()[i] = v;
+  };
+  auto all = [](const Tensor& t, float v) {
+    for (int64_t i = 0; i < t.numel(); ++i)
+      if (t.data<float>()[i] != v) return false;
+    return true;
+  };
+  // x dies before z is requested, y lives through: 2 regions live at most.
+  auto run = [&](bool keep_x) {
+    a.reset();
+    Tensor x = a.alloc_uninit({1024});
+    fill(x, 1.0f);
+    Tensor y = a.alloc_uninit({1024});
+    fill(y, 2.0f);
+    Tensor kept = keep_x ? x : Tensor();
+    x = Tensor();
+    Tensor z = a.alloc_uninit({1024});
+    fill(z, 3.0f);
+    CHECK(all(y, 2.0f));
+    if (keep_x) CHECK(all(kept, 1.0f));  // not overwritten by z
+    a.plan();
+  };
+  run(false);
+  CHECK(a.peak() == 8192);
+  CHECK(a.reserved() == 8192);  // x and z share a place
+  const std::size_t blocks = a.allocations();
+  for (int i = 0; i < 2; ++i) {
+    run(false);
+    CHECK(a.allocations() == blocks);
+    CHECK(a.reserved() == 8192);
+  }
+  run(true);  // x outlives its plan: z falls back to its own memory, then the arena plans again
+  CHECK(a.reserved() == 8192 + 4096);  // the old block and one new for what does not fit
+  CHECK(a.allocations() == blocks + 1);
+  run(true);  // now planned
+  CHECK(a.allocations() == blocks + 1);
+}
