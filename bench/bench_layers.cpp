@@ -10,6 +10,11 @@
 //
 //   bench-layers [--threads N] [--reps R] [--filter SUBSTR] [--ref-max-gflop G] [--no-ref]
 //   bench-layers --model S|M|L    the whole network once, its convs traced per shape
+//   bench-layers --precision bf16 each layer in float32 and in bfloat16 (ops::Precision::BF16:
+//                                 AMX or AVX512-BF16, whichever this CPU has), with the
+//                                 bf16 kernel's peak measured in the same run by a
+//                                 register-only tile / dot-product loop on every thread;
+//                                 with --model: the network in bf16
 //
 // Shapes are per image at batch 1 (the network runs both images through the
 // backbone, stems and matching head; those layers count twice per frame).
@@ -78,6 +83,32 @@ double fma_peak_gflops(int threads) {
     if (chk == 12345.0f) std::printf(" ");  // keep the loop alive
     const double flops = double(threads) * double(iters) * 24.0 * simd::kW * 2.0;
     best = std::max(best, flops / dt * 1e-9);
+  }
+  return best;
+}
+
+// Register-only bf16 loop of kernel k on `threads` threads (ops/simd/bf16_conv.h), GFLOP/s.
+double bf16_peak_gflops(simd::Bf16Kernel k, int threads) {
+  if (k == simd::Bf16Kernel::None) return 0;
+  const int64_t iters = k == simd::Bf16Kernel::Amx ? 2000000 : 10000000;
+  const double per = k == simd::Bf16Kernel::Amx ? simd::detail::kAmxPeakMacsPerIter : simd::detail::kAvx512Bf16PeakMacsPerIter;
+  double best = 0;
+  for (int rep = 0; rep < 7; ++rep) {
+    std::vector<float> sink(static_cast<std::size_t>(threads), 0.0f);
+    const double t0 = now_s();
+#if defined(_OPENMP)
+#pragma omp parallel num_threads(threads)
+#endif
+    {
+      int tid = 0;
+#if defined(_OPENMP)
+      tid = omp_get_thread_num();
+#endif
+      sink[static_cast<std::size_t>(tid)] = simd::detail::bf16_peak_loop(k, iters);
+    }
+    const double dt = now_s() - t0;
+    if (sink[0] == 12345.0f) std::printf(" ");
+    best = std::max(best, double(threads) * double(iters) * per * 2.0 / dt * 1e-9);
   }
   return best;
 }
@@ -309,7 +340,7 @@ struct TraceLog {
   }
 };
 
-int run_model(const std::string& v, double peak) {
+int run_model(const std::string& v, double peak, ops::Precision prec) {
   esm::ModelConfig cfg;
   if (v == "S") cfg.variant = esm::Variant::S;
   else if (v == "M") cfg.variant = esm::Variant::M;
@@ -319,6 +350,7 @@ int run_model(const std::string& v, double peak) {
     return 2;
   }
   esm::Model m = esm::Model::synthetic(cfg);
+  m.set_precision(prec);
   esm::Image a;
   a.width = 1248, a.height = 384, a.channels = 3;
   a.pixels.resize(std::size_t(1248) * 384 * 3);
@@ -337,6 +369,7 @@ int run_model(const std::string& v, double peak) {
   double ct = 0, cm = 0;
   for (const TraceRow& r : log.rows) ct += r.seconds, cm += r.macs;
   std::sort(log.rows.begin(), log.rows.end(), [](const TraceRow& x, const TraceRow& y) { return x.seconds > y.seconds; });
+  std::printf("precision %s; ", ops::precision_name(prec));
   std::printf("model %s-gwc 1248x384: first infer %.1f ms, second %.1f ms; convolutions %.1f ms, %.2f GFLOP, %.1f "
               "GFLOP/s (%.0f%% of peak)\n",
               v.c_str(), first * 1e3, second * 1e3, ct * 1e3, 2 * cm * 1e-9, 2 * cm * 1e-9 / ct,
@@ -356,6 +389,7 @@ int main(int argc, char** argv) {
   int threads = esm::num_threads(), reps = 5;
   double ref_max_gflop = 0.15;
   std::string filter, model_variant;
+  ops::Precision prec = ops::Precision::FP32;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     auto next = [&]() -> const char* {
@@ -371,10 +405,17 @@ int main(int argc, char** argv) {
     else if (a == "--ref-max-gflop") ref_max_gflop = std::atof(next());
     else if (a == "--no-ref") ref_max_gflop = -1;
     else if (a == "--model") model_variant = next();
-    else {
+    else if (a == "--precision") {
+      try {
+        prec = ops::parse_precision(next(), "--precision");
+      } catch (const esm::Error& e) {
+        std::fprintf(stderr, "%s\n", e.what());
+        return 2;
+      }
+    } else {
       std::fprintf(stderr,
                    "usage: bench-layers [--threads N] [--reps R] [--filter SUBSTR] [--ref-max-gflop G] [--no-ref] "
-                   "[--model S|M|L]\n");
+                   "[--model S|M|L] [--precision fp32|bf16]\n");
       return 2;
     }
   }
@@ -400,7 +441,60 @@ int main(int argc, char** argv) {
   std::printf("GFLOP = 2 x dense MACs; GF/s med/best from the median/min time; %%peak = best GF/s / peak on %d "
               "thread(s)\n",
               threads);
-  if (!model_variant.empty()) return run_model(model_variant, peak);
+  const simd::Bf16Kernel bk = simd::best_bf16_kernel();
+  double bpeak = 0;
+  if (prec == ops::Precision::BF16) {
+    std::printf("CPU features: %s; bf16 kernel: %s\n", simd::cpu_features().str().c_str(), simd::bf16_kernel_name(bk));
+    bpeak = bf16_peak_gflops(bk, threads);
+    if (bpeak > 0)
+      std::printf("measured %s bf16 peak (register-only loop, best of 7): %.2f TFLOP/s on %d thread(s)\n",
+                  simd::bf16_kernel_name(bk), bpeak * 1e-3, threads);
+    else
+      std::printf("no bf16 kernel on this CPU: --precision bf16 runs float32\n");
+  }
+  if (!model_variant.empty()) {
+    // %peak: of the bf16 kernel's peak under --precision bf16
+    return run_model(model_variant, prec == ops::Precision::BF16 && bpeak > 0 ? bpeak : peak, prec);
+  }
+  if (prec == ops::Precision::BF16) {
+    // bf16 table: every layer in float32 and in bf16, same inputs, interleaved.
+    std::printf("%-38s %-4s %-12s %7s %9s %9s %9s %7s %6s %9s %7s\n", "layer", "var", "bf16 path", "GFLOP", "bf16_med",
+                "bf16_min", "fp32_min", "TF/s", "%amx", "fp32GF/s", "speedup");
+    double sf = 0, s16 = 0, s32 = 0;
+    for (const Layer& L : esmstereo_layers()) {
+      if (!filter.empty() && L.name.find(filter) == std::string::npos) continue;
+      Prepared P = prepare(L);
+      const double gflop = 2.0 * double(P.macs) * 1e-9;
+      const ops::ConvOp op = L.kind == Kind::CT2   ? ops::ConvOp::ConvTranspose2d
+                             : L.kind == Kind::C3  ? ops::ConvOp::Conv3d
+                             : L.kind == Kind::CT3 ? ops::ConvOp::ConvTranspose3d
+                                                   : ops::ConvOp::Conv2d;
+      const int r = gflop > 5.0 ? std::max(3, reps / 2) : reps;
+      Stats b16, f32;
+      ops::ConvPath path;
+      {
+        ops::ScopedPrecision sp(ops::Precision::FP32);
+        P.run();
+        f32 = time_runs(P.run, r);
+      }
+      {
+        ops::ScopedPrecision sp(ops::Precision::BF16);
+        P.run();
+        path = ops::last_conv_path(op);
+        b16 = time_runs(P.run, r);
+      }
+      sf += gflop, s16 += b16.mn, s32 += f32.mn;
+      std::printf("%-38s %-4s %-12s %7.3f %9.0f %9.0f %9.0f %7.3f %5.0f%% %9.1f %6.2fx\n", L.name.c_str(), L.variants,
+                  ops::conv_path_name(path), gflop, b16.med * 1e6, b16.mn * 1e6, f32.mn * 1e6, gflop / b16.mn * 1e-3,
+                  bpeak > 0 ? 100.0 * gflop / b16.mn / bpeak : 0.0, gflop / f32.mn, f32.mn / b16.mn);
+      std::fflush(stdout);
+    }
+    if (s16 > 0)
+      std::printf("all listed layers: %.2f GFLOP, best sums bf16 %.1f ms (%.3f TFLOP/s, %.1f%% of the bf16 peak), "
+                  "fp32 %.1f ms; speedup %.2fx\n",
+                  sf, s16 * 1e3, sf / s16 * 1e-3, bpeak > 0 ? 100.0 * sf / s16 / bpeak : 0.0, s32 * 1e3, s32 / s16);
+    return 0;
+  }
   std::printf("%-38s %-4s %-16s %7s %9s %9s %9s %7s %7s %6s %9s %7s\n", "layer", "var", "path", "GFLOP", "med_us",
               "min_us", "max_us", "GF/s", "best", "%peak", "ref_us", "speedup");
   double sum_flop = 0, sum_t = 0, sum_tb = 0;

@@ -27,6 +27,8 @@
 #include "esm/ops/simd/simd.h"
 #include "esm/ops/simd/gemm.h"
 #include "esm/ops/simd/conv_fast.h"
+#include "esm/ops/simd/cpu_features.h"
+#include "esm/ops/simd/bf16_conv.h"
 #include "esm/ops/dispatch.h"
 #include "esm/ops/batchnorm.h"
 #include "esm/ops/squeeze_excite.h"

@@ -16,7 +16,9 @@
 #error "include <esm/esm.h>, not esm/model/layers.h directly"
 #endif
 
+#include <initializer_list>
 #include <map>
+#include <memory>
 #include <set>
 #include <string>
 #include <vector>
@@ -108,12 +110,27 @@ struct ConvLayer {
     return tr ? weight.dim(1) * geom.groups : weight.dim(0);
   }
 
-  // y = act(conv(x) + bias), y preallocated with the output shape.
+  // The weights in bf16, packed for the bf16 kernels (ops/simd/bf16_conv.h):
+  // made on the first run under Precision::BF16 of a conv that can use them
+  // (conv2d/conv3d, groups 1, enough channels), then reused; copies of the
+  // layer share them. Not made at all while the precision is FP32.
+  mutable std::shared_ptr<const ops::simd::Bf16Weights> bf16_packed;
+  const ops::simd::Bf16Weights* bf16_weights() const {
+    if (ops::precision() != ops::Precision::BF16) return nullptr;
+    if ((kind != ConvKind::Conv2d && kind != ConvKind::Conv3d) || geom.groups != 1) return nullptr;
+    const int64_t cout = weight.dim(0), cin = weight.dim(1), taps = weight.numel() / (cout * cin);
+    if (!ops::bf16_conv_worthwhile(cin, cout, taps)) return nullptr;
+    if (!bf16_packed) bf16_packed = ops::simd::pack_bf16_weights(weight.data<float>(), cout, cin, taps);
+    return bf16_packed.get();
+  }
+
+  // y = act(conv(x) + bias), y preallocated with the output shape. Under
+  // ops::Precision::BF16 the dense convs run in bfloat16 (ops/dispatch.h).
   void run(const Tensor& x, Tensor& y) const {
     switch (kind) {
-      case ConvKind::Conv2d: ops::conv2d(x, weight, &bias, y, p2()); break;
+      case ConvKind::Conv2d: ops::detail::conv2d_dispatch(x, weight, &bias, y, p2(), bf16_weights()); break;
       case ConvKind::ConvTranspose2d: ops::conv_transpose2d(x, weight, &bias, y, pt2()); break;
-      case ConvKind::Conv3d: ops::conv3d(x, weight, &bias, y, p3()); break;
+      case ConvKind::Conv3d: ops::detail::conv3d_dispatch(x, weight, &bias, y, p3(), bf16_weights()); break;
       case ConvKind::ConvTranspose3d: ops::conv_transpose3d(x, weight, &bias, y, pt3()); break;
     }
   }
@@ -226,9 +243,11 @@ inline ConvLayer make_conv(const WeightStore& ws, ConvKind kind, const std::stri
 // A Sequential of BasicConvs / plain convs run one after another.
 struct ConvSeq {
   std::vector<ConvLayer> layers;
-  Tensor forward(const Tensor& x, const RunContext& ctx) const {
+  // x by value: a caller that moves its input in lets it die after the first layer.
+  Tensor forward(Tensor x, const RunContext& ctx) const {
     ESM_CHECK(!layers.empty());
     Tensor y = layers[0].forward(x, ctx);
+    x = Tensor();
     for (std::size_t i = 1; i < layers.size(); ++i) y = layers[i].forward(y, ctx);
     return y;
   }
@@ -258,10 +277,11 @@ inline ConvLayer basic_conv(const WeightStore& ws, const std::string& prefix, Co
 // Op glue for model code: each helper takes its output from the context and
 // calls the op's dispatch entry point.
 
-// torch.cat(xs, dim=1) for rank-4 or rank-5 tensors.
-inline Tensor cat_channels(const std::vector<Tensor>& xs, const RunContext& ctx) {
-  ESM_CHECK(!xs.empty());
-  Shape s = xs[0].shape();
+// torch.cat(xs, dim=1) for rank-4 or rank-5 tensors. An initializer list:
+// cat_channels({a, b}, ctx) allocates nothing but its output.
+inline Tensor cat_channels(std::initializer_list<Tensor> xs, const RunContext& ctx) {
+  ESM_CHECK(xs.size() > 0);
+  Shape s = xs.begin()->shape();
   int64_t c = 0;
   for (auto& x : xs) {
     ESM_REQUIRE(x.rank() == s.rank(), ErrorCode::ShapeMismatch, "concat: ", x.shape().str(), " vs ", s.str());
@@ -274,7 +294,7 @@ inline Tensor cat_channels(const std::vector<Tensor>& xs, const RunContext& ctx)
   Tensor y = ctx.alloc_uninit(s);
   ops::ConcatParams p;
   p.dim = 1;
-  ops::concat(xs, y, p);
+  ops::concat(xs.begin(), xs.size(), y, p);
   return y;
 }
 
@@ -282,8 +302,7 @@ inline Tensor cat_channels(const std::vector<Tensor>& xs, const RunContext& ctx)
 inline Tensor crop_origin(const Tensor& x, const Shape& extent, const RunContext& ctx) {
   if (extent == x.shape()) return x;
   Tensor y = ctx.alloc_uninit(extent);
-  ops::CropParams p;
-  p.start = std::vector<int64_t>(static_cast<std::size_t>(x.rank()), 0);
+  ops::CropParams p;  // start empty: the origin (no allocation)
   ops::crop(x, y, p);
   return y;
 }

@@ -24,9 +24,28 @@
 //   Depthwise        conv2d with groups == Cin == Cout: direct SIMD kernel
 //   TransposedPhase  every conv_transpose2d/3d: sub-pixel (stride phase) decomposition into
 //                    stride-1 implicit GEMMs
+//   Bf16Amx          under Precision::BF16 (below): a Pointwise/Gemm conv in bfloat16 on AMX tiles
+//   Bf16Avx512       the same on AVX512-BF16 dot products (CPUs without AMX)
 // Fast paths accumulate in float32 (FMA) in a different order than the
 // reference (double): results agree to ~1e-6 relative of the accumulated
 // magnitude; see tests/test_ops_fast.cpp for the stated tolerance.
+//
+// Precision (which arithmetic the dense forward convs use):
+//   Precision::FP32   float32 everywhere (default; results never depend on the bf16 code)
+//   Precision::BF16   conv2d / conv3d with groups 1 that would run Pointwise or Gemm, with
+//                     Cin >= kBf16MinChannels and Cout >= kBf16MinChannels (1x1: Cin >=
+//                     kBf16MinPointwiseCin; bf16_conv_worthwhile), run in bfloat16
+//                     (x and w rounded to bf16, float32 accumulation, float32 bias, activation
+//                     and output; simd/bf16_conv.h) on the best kernel this machine has:
+//                     AMX tiles (Bf16Amx), else AVX512-BF16 (Bf16Avx512), else float32 as with
+//                     FP32 (the fallback). Depthwise and transposed convs, small convs and
+//                     every non-conv op (cost volumes, regression, ...) stay float32.
+//                     PathPolicy::ForceReference wins over BF16 (the reference is float32).
+// The effective precision of a call is the calling thread's override (ScopedPrecision), else
+// the process-wide default (set_precision; initially ESM_PRECISION = "fp32" or "bf16" from
+// the environment, anything else or unset: FP32). Which bf16 kernel runs can be forced per
+// thread with ScopedBf16Kernel (tests); forcing a kernel this machine lacks throws
+// esm::Error(Unsupported) at the conv call; Bf16Kernel::None forces the float32 fallback.
 //
 // Reporting which path ran:
 //   last_conv_path(op)          path of the calling thread's last call of `op` (None before any)
@@ -45,15 +64,39 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
+#include <string>
 
 namespace esm {
 namespace ops {
 
 enum class PathPolicy : uint8_t { Auto = 0, ForceReference, ForceFast };
 enum class ConvOp : uint8_t { Conv2d = 0, ConvTranspose2d, Conv3d, ConvTranspose3d };
-enum class ConvPath : uint8_t { None = 0, Reference, Pointwise, Gemm, Depthwise, TransposedPhase };
+enum class ConvPath : uint8_t { None = 0, Reference, Pointwise, Gemm, Depthwise, TransposedPhase, Bf16Amx, Bf16Avx512 };
 constexpr int kNumConvOps = 4;
-constexpr int kNumConvPaths = 6;
+constexpr int kNumConvPaths = 8;
+enum class Precision : uint8_t { FP32 = 0, BF16 };
+// bf16 only for convs with at least this many input and output channels
+// (the kernels pad Cin to 32 and Cout to 16: smaller convs gain nothing).
+constexpr int64_t kBf16MinChannels = 8;
+// 1x1(x1) convs only from this many input channels: with a short reduction
+// (K = Cin) the bf16 path is bound by its input conversion and output
+// epilogue and measured no faster than float32 (bench-layers --precision
+// bf16: 0.2-1.1x below 128 input channels, 1.1-1.6x from 144 up; kernels
+// > 1 tap: 1.4-8x).
+constexpr int64_t kBf16MinPointwiseCin = 128;
+// Whether bf16 pays for a groups-1 forward conv of this size (taps = kd*kh*kw).
+inline bool bf16_conv_worthwhile(int64_t cin, int64_t cout, int64_t taps) {
+  return cin >= kBf16MinChannels && cout >= kBf16MinChannels && (taps > 1 || cin >= kBf16MinPointwiseCin);
+}
+
+inline const char* precision_name(Precision p) { return p == Precision::BF16 ? "bf16" : "fp32"; }
+// "fp32" / "bf16" -> Precision; throws esm::Error(InvalidArgument) naming `what` otherwise.
+inline Precision parse_precision(const std::string& s, const char* what = "precision") {
+  if (s == "fp32" || s == "float32") return Precision::FP32;
+  if (s == "bf16" || s == "bfloat16") return Precision::BF16;
+  fail(ErrorCode::InvalidArgument, what, " must be fp32 or bf16, got '", s, "'");
+}
 
 inline const char* path_policy_name(PathPolicy p) {
   switch (p) {
@@ -80,6 +123,8 @@ inline const char* conv_path_name(ConvPath p) {
     case ConvPath::Gemm: return "gemm";
     case ConvPath::Depthwise: return "depthwise";
     case ConvPath::TransposedPhase: return "transposed-phase";
+    case ConvPath::Bf16Amx: return "bf16-amx";
+    case ConvPath::Bf16Avx512: return "bf16-avx512";
   }
   return "?";
 }
@@ -103,6 +148,7 @@ namespace detail {
 
 struct DispatchState {
   std::atomic<int> policy{-1};  // -1: not yet read from the environment
+  std::atomic<int> precision{-1};  // -1: not yet read from the environment
   std::atomic<uint64_t> counts[kNumConvOps][kNumConvPaths];
   std::atomic<ConvTraceFn> trace{nullptr};
   std::atomic<void*> trace_user{nullptr};
@@ -118,6 +164,19 @@ inline DispatchState& dispatch_state() {
 inline int& thread_policy_override() {  // -1: none
   thread_local int p = -1;
   return p;
+}
+inline int& thread_precision_override() {  // -1: none
+  thread_local int p = -1;
+  return p;
+}
+inline int& thread_bf16_kernel_override() {  // -1: none (best available)
+  thread_local int k = -1;
+  return k;
+}
+inline Precision precision_from_env() {
+  const char* e = std::getenv("ESM_PRECISION");
+  if (e && (std::strcmp(e, "bf16") == 0 || std::strcmp(e, "bfloat16") == 0)) return Precision::BF16;
+  return Precision::FP32;
 }
 inline ConvPath* thread_last_paths() {
   thread_local ConvPath last[kNumConvOps] = {ConvPath::None, ConvPath::None, ConvPath::None, ConvPath::None};
@@ -164,6 +223,63 @@ class ScopedPathPolicy {
  private:
   int saved_;
 };
+
+// Process-wide default precision, and the effective one of this thread.
+inline void set_precision(Precision p) { detail::dispatch_state().precision.store(int(p)); }
+inline Precision default_precision() {
+  auto& st = detail::dispatch_state().precision;
+  int v = st.load();
+  if (v < 0) {
+    int expected = -1;
+    st.compare_exchange_strong(expected, int(detail::precision_from_env()));
+    v = st.load();
+  }
+  return Precision(v);
+}
+inline Precision precision() {
+  const int o = detail::thread_precision_override();
+  return o >= 0 ? Precision(o) : default_precision();
+}
+
+// Overrides the precision on the calling thread for the lifetime of the object (nests).
+class ScopedPrecision {
+ public:
+  explicit ScopedPrecision(Precision p) : saved_(detail::thread_precision_override()) {
+    detail::thread_precision_override() = int(p);
+  }
+  ~ScopedPrecision() { detail::thread_precision_override() = saved_; }
+  ScopedPrecision(const ScopedPrecision&) = delete;
+  ScopedPrecision& operator=(const ScopedPrecision&) = delete;
+
+ private:
+  int saved_;
+};
+
+// The bf16 kernel BF16 convs use on this thread: the ScopedBf16Kernel override, else the
+// best this machine has (simd::best_bf16_kernel).
+inline simd::Bf16Kernel bf16_kernel() {
+  const int o = detail::thread_bf16_kernel_override();
+  return o >= 0 ? simd::Bf16Kernel(o) : simd::best_bf16_kernel();
+}
+class ScopedBf16Kernel {
+ public:
+  explicit ScopedBf16Kernel(simd::Bf16Kernel k) : saved_(detail::thread_bf16_kernel_override()) {
+    detail::thread_bf16_kernel_override() = int(k);
+  }
+  ~ScopedBf16Kernel() { detail::thread_bf16_kernel_override() = saved_; }
+  ScopedBf16Kernel(const ScopedBf16Kernel&) = delete;
+  ScopedBf16Kernel& operator=(const ScopedBf16Kernel&) = delete;
+
+ private:
+  int saved_;
+};
+
+// Whether a forward conv with this (validated) geometry runs in bf16 when the
+// precision is BF16 and a bf16 kernel is available (see "Precision" above).
+inline bool bf16_conv_eligible(ConvOp op, const detail::ConvGeom& g) {
+  if (op != ConvOp::Conv2d && op != ConvOp::Conv3d) return false;
+  return g.groups == 1 && bf16_conv_worthwhile(g.cin, g.cout, g.k[0] * g.k[1] * g.k[2]);  // never depthwise
+}
 
 inline ConvPath last_conv_path(ConvOp op) { return detail::thread_last_paths()[int(op)]; }
 inline uint64_t conv_path_count(ConvOp op, ConvPath p) {
@@ -223,15 +339,38 @@ inline void run_fast_conv(ConvPath path, const float* x, const float* w, const f
 }
 
 // Shared tail of the four dispatchers: geometry validated, y checked.
+// `bf16w`: the conv's weights pre-packed for the bf16 kernels (nullptr: packed
+// here when a BF16 call needs them).
 template <typename RefFn>
 inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
-                          const ConvGeom& g, Activation act, const int* out_pad, RefFn&& ref) {
-  const ConvPath path = select_conv_path(op, g, path_policy());
+                          const ConvGeom& g, Activation act, const int* out_pad, RefFn&& ref,
+                          const simd::Bf16Weights* bf16w = nullptr) {
+  ConvPath path = select_conv_path(op, g, path_policy());
+  simd::Bf16Kernel kern = simd::Bf16Kernel::None;
+  if (path != ConvPath::Reference && precision() == Precision::BF16 && bf16_conv_eligible(op, g)) {
+    kern = bf16_kernel();
+    ESM_REQUIRE(simd::bf16_kernel_available(kern), ErrorCode::Unsupported, conv_op_name(op), ": bf16 kernel ",
+                simd::bf16_kernel_name(kern), " forced, but this machine lacks it (CPU features: ",
+                simd::cpu_features().str(), ")");
+    if (kern == simd::Bf16Kernel::Amx) path = ConvPath::Bf16Amx;
+    else if (kern == simd::Bf16Kernel::Avx512Bf16) path = ConvPath::Bf16Avx512;
+  }
   const ConvTraceFn trace = dispatch_state().trace.load();
   std::chrono::steady_clock::time_point t0;
   if (trace) t0 = std::chrono::steady_clock::now();
   if (path == ConvPath::Reference) {
     ref();
+  } else if (path == ConvPath::Bf16Amx || path == ConvPath::Bf16Avx512) {
+    if (y.numel() > 0) {
+      std::shared_ptr<simd::Bf16Weights> local;
+      const int64_t taps = g.k[0] * g.k[1] * g.k[2];
+      if (!bf16w || bf16w->cout != g.cout || bf16w->cin != g.cin || bf16w->taps != taps) {
+        local = simd::pack_bf16_weights(w.data<float>(), g.cout, g.cin, taps);
+        bf16w = local.get();
+      }
+      simd::conv_forward_bf16(x.data<float>(), *bf16w, bias ? bias->data<float>() : nullptr, y.data<float>(), g, act,
+                              kern);
+    }
   } else if (y.numel() > 0) {
     run_fast_conv(path, x.data<float>(), w.data<float>(), bias ? bias->data<float>() : nullptr, y.data<float>(), g,
                   act);
@@ -260,7 +399,8 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
   }
 }
 
-inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p) {
+inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p,
+                            const simd::Bf16Weights* bf16w) {
   const char* op = "conv2d";
   require_f32(x, 4, op, "x");
   require_f32(w, 4, op, "weight");
@@ -275,7 +415,10 @@ inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias
   g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
   g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
   g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
-  dispatch_conv(ConvOp::Conv2d, x, w, bias, y, g, p.act, nullptr, [&] { conv2d_ref(x, w, bias, y, p); });
+  dispatch_conv(ConvOp::Conv2d, x, w, bias, y, g, p.act, nullptr, [&] { conv2d_ref(x, w, bias, y, p); }, bf16w);
+}
+inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p) {
+  conv2d_dispatch(x, w, bias, y, p, nullptr);
 }
 
 inline void conv_transpose2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
@@ -299,7 +442,8 @@ inline void conv_transpose2d_dispatch(const Tensor& x, const Tensor& w, const Te
                 [&] { conv_transpose2d_ref(x, w, bias, y, p); });
 }
 
-inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p) {
+inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p,
+                            const simd::Bf16Weights* bf16w) {
   const char* op = "conv3d";
   require_f32(x, 5, op, "x");
   require_f32(w, 5, op, "weight");
@@ -314,7 +458,10 @@ inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias
   g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
   g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
   g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
-  dispatch_conv(ConvOp::Conv3d, x, w, bias, y, g, p.act, nullptr, [&] { conv3d_ref(x, w, bias, y, p); });
+  dispatch_conv(ConvOp::Conv3d, x, w, bias, y, g, p.act, nullptr, [&] { conv3d_ref(x, w, bias, y, p); }, bf16w);
+}
+inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p) {
+  conv3d_dispatch(x, w, bias, y, p, nullptr);
 }
 
 inline void conv_transpose3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,

@@ -1,0 +1,412 @@
+// bfloat16 convolution paths (esm/ops/simd/bf16_conv.h, Precision::BF16 in
+// esm/ops/dispatch.h): every bf16 kernel this machine has (AMX tiles,
+// AVX512-BF16; a kernel the CPU lacks is skipped with a MESSAGE) against
+//   (a) the float32 reference evaluated on bf16-rounded x and w: the same
+//       products, so only the float32 accumulation order differs. Element
+//       passes when |bf16 - ref_bf16| <= 2e-5 + 2e-5 * |ref_bf16| (the fp32
+//       fast paths' error budget, doubled: AMX sums pairs of products before
+//       accumulating);
+//   (b) the float32 reference on the original x and w (what bf16 costs):
+//       max |bf16 - ref| <= 0.02 + 0.01 * |ref| and RMS(bf16 - ref) <= 0.003.
+//       Inputs are uniform in [-1, 1], weights scaled by 1/sqrt(fan-in), so
+//       outputs are O(1); rounding x and w to bf16 (8 significant bits,
+//       relative error <= 2^-8 each, ~2^-8/sqrt(3) RMS) gives an RMS error of
+//       about 2^-8 * sqrt(2/3) * RMS(output) ~ 0.0005 (measured: RMS <= 0.00055,
+//       max 0.0033 over this file, AMX and AVX512-BF16 alike; bf16 vs the
+//       bf16-input reference: max 7.2e-7).
+// Shapes the dispatcher keeps in float32 (1x1 with few input channels) are
+// checked on the kernels directly.
+// plus: AMX == AVX512-BF16 (to accumulation order), the float32 fallback
+// (Bf16Kernel::None forced) is bit-identical to Precision::FP32, convs that
+// must stay float32 (depthwise, groups > 1, few channels, transposed) do, the
+// reference policy wins over BF16, results do not depend on the thread count
+// or on chunking, bf16 rounding itself, and the model level (Model::set_precision).
+#include "support/golden.h"
+
+#include <cmath>
+#include <cstring>
+#include <string>
+#include <vector>
+
+using esm::Activation;
+using esm::Shape;
+using esm::Tensor;
+namespace ops = esm::ops;
+namespace simd = esm::ops::simd;
+using ops::ConvOp;
+using ops::ConvPath;
+using ops::Precision;
+using simd::Bf16Kernel;
+
+namespace {
+
+Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
+  Tensor t = Tensor::zeros(s);
+  float* p = t.data<float>();
+  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 12345;
+  for (int64_t i = 0; i < t.numel(); ++i) {
+    z ^= z << 13;
+    z ^= z >> 7;
+    z ^= z << 17;
+    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
+  }
+  return t;
+}
+
+Tensor bf16_rounded(const Tensor& t) {
+  Tensor r = t.clone();
+  float* p = r.data<float>();
+  for (int64_t i = 0; i < r.numel(); ++i) p[i] = simd::round_to_bf16(p[i]);
+  return r;
+}
+
+bool same_bits(const Tensor& a, const Tensor& b) {
+  return a.shape() == b.shape() &&
+         std::memcmp(a.data<float>(), b.data<float>(), sizeof(float) * static_cast<std::size_t>(a.numel())) == 0;
+}
+
+std::vector<Bf16Kernel> kernels_here(const char* what) {
+  std::vector<Bf16Kernel> ks;
+  for (Bf16Kernel k : {Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16}) {
+    if (simd::bf16_kernel_available(k)) ks.push_back(k);
+    else MESSAGE(std::string(what) << ": bf16 kernel " << std::string(simd::bf16_kernel_name(k)) << " not available on this machine (CPU features: "
+                      << simd::cpu_features().str() << "), skipped");
+  }
+  return ks;
+}
+
+// A forward conv case (2-d: in = {h, w}; 3-d: {d, h, w}); cubic kernels.
+struct Case {
+  std::string name;
+  bool three = false;
+  int64_t n = 1, cin = 16, cout = 16;
+  std::vector<int64_t> in;
+  int k = 3, stride = 1, pad = 1, dil = 1, groups = 1;
+  Activation act = Activation::None;
+};
+
+struct Prepared {
+  Tensor x, w, b;
+};
+
+Prepared prepare(const Case& c) {
+  Prepared P;
+  const int64_t kk = c.three ? int64_t(c.k) * c.k * c.k : int64_t(c.k) * c.k;
+  const Shape xs = c.three ? Shape{c.n, c.cin, c.in[0], c.in[1], c.in[2]} : Shape{c.n, c.cin, c.in[0], c.in[1]};
+  const Shape ws = c.three ? Shape{c.cout, c.cin / c.groups, c.k, c.k, c.k} : Shape{c.cout, c.cin / c.groups, c.k, c.k};
+  P.x = random_tensor(xs, 11 + uint64_t(c.cin));
+  P.w = random_tensor(ws, 23 + uint64_t(c.cout), 1.0f / std::sqrt(float(c.cin / c.groups * kk)));
+  P.b = random_tensor(Shape{c.cout}, 5, 0.25f);
+  return P;
+}
+
+// Runs the case through the dispatcher (ops::conv2d / conv3d) or the reference.
+Tensor run(const Case& c, const Tensor& x, const Tensor& w, const Tensor& b, bool reference = false) {
+  if (c.three) {
+    ops::Conv3dParams p;
+    p.stride_d = p.stride_h = p.stride_w = c.stride;
+    p.pad_d = p.pad_h = p.pad_w = c.pad;
+    p.dilation_d = p.dilation_h = p.dilation_w = c.dil;
+    p.groups = c.groups;
+    p.act = c.act;
+    return reference ? ops::conv3d_ref(x, w, &b, p) : ops::conv3d(x, w, &b, p);
+  }
+  ops::Conv2dParams p;
+  p.stride_h = p.stride_w = c.stride;
+  p.pad_h = p.pad_w = c.pad;
+  p.dilation_h = p.dilation_w = c.dil;
+  p.groups = c.groups;
+  p.act = c.act;
+  return reference ? ops::conv2d_ref(x, w, &b, p) : ops::conv2d(x, w, &b, p);
+}
+
+struct Diff {
+  double max_abs = 0, max_excess = 0, rms = 0;
+};
+Diff compare(const Tensor& got, const Tensor& want, double atol, double rtol) {
+  Diff d;
+  const float* g = got.data<float>();
+  const float* r = want.data<float>();
+  double ss = 0;
+  for (int64_t i = 0; i < got.numel(); ++i) {
+    const double e = std::fabs(double(g[i]) - double(r[i]));
+    d.max_abs = std::max(d.max_abs, e);
+    d.max_excess = std::max(d.max_excess, e - (atol + rtol * std::fabs(double(r[i]))));
+    ss += e * e;
+  }
+  d.rms = got.numel() ? std::sqrt(ss / double(got.numel())) : 0;
+  return d;
+}
+
+ConvOp op_of(const Case& c) { return c.three ? ConvOp::Conv3d : ConvOp::Conv2d; }
+
+ops::detail::ConvGeom geom_of(const Case& c) {
+  ops::detail::ConvGeom g;
+  g.n = c.n, g.cin = c.cin, g.cout = c.cout, g.groups = c.groups;
+  const int off = c.three ? 0 : 1;
+  for (int d = off; d < 3; ++d) {
+    g.in[d] = c.in[static_cast<std::size_t>(d - off)];
+    g.k[d] = c.k, g.stride[d] = c.stride, g.pad[d] = c.pad, g.dil[d] = c.dil;
+    g.out[d] = (g.in[d] + 2 * c.pad - c.dil * (c.k - 1) - 1) / c.stride + 1;
+  }
+  return g;
+}
+
+// The bf16 kernel k called directly (also for shapes the dispatcher keeps in float32).
+Tensor run_kernel(const Case& c, const Prepared& P, Bf16Kernel k,
+                  int64_t max_buffer_floats = simd::kMaxPhaseBufferFloats) {
+  const ops::detail::ConvGeom g = geom_of(c);
+  const Shape ys = c.three ? Shape{c.n, c.cout, g.out[0], g.out[1], g.out[2]} : Shape{c.n, c.cout, g.out[1], g.out[2]};
+  Tensor y = Tensor::zeros(ys);
+  auto W = simd::pack_bf16_weights(P.w.data<float>(), c.cout, c.cin, P.w.numel() / (c.cout * c.cin));
+  simd::conv_forward_bf16(P.x.data<float>(), *W, P.b.data<float>(), y.data<float>(), g, c.act, k, max_buffer_floats);
+  return y;
+}
+ConvPath path_of(Bf16Kernel k) { return k == Bf16Kernel::Amx ? ConvPath::Bf16Amx : ConvPath::Bf16Avx512; }
+
+// The ESMStereo shapes the bf16 path takes (smaller spatial sizes), and the
+// edges of the layout: channels not multiples of 16/32, N = 2, strides,
+// padding, dilation, 1x1 with padding, 3-d.
+std::vector<Case> bf16_cases() {
+  const Activation GE = Activation::GELU, SI = Activation::SiLU, R6 = Activation::ReLU6, NO = Activation::None;
+  std::vector<Case> v;
+  auto c2 = [&](std::string name, int64_t cin, int64_t cout, int64_t h, int64_t w, int k, int s, int p, Activation a,
+                int dil = 1, int64_t n = 1) {
+    Case c;
+    c.name = std::move(name), c.cin = cin, c.cout = cout, c.in = {h, w}, c.k = k, c.stride = s, c.pad = p, c.act = a;
+    c.dil = dil, c.n = n;
+    v.push_back(c);
+  };
+  auto c3 = [&](std::string name, int64_t cin, int64_t cout, std::vector<int64_t> in, int k, int s, int p,
+                Activation a) {
+    Case c;
+    c.name = std::move(name), c.three = true, c.cin = cin, c.cout = cout, c.in = std::move(in), c.k = k;
+    c.stride = s, c.pad = p, c.act = a;
+    v.push_back(c);
+  };
+  c2("3x3 16->16 (stem_2.1)", 16, 16, 23, 61, 3, 1, 1, Activation::ReLU);
+  c2("3x3 16->24 s2 (conv_f0 s2)", 16, 24, 24, 62, 3, 2, 1, GE);
+  c2("3x3 136->64 (S.conv)", 136, 64, 12, 39, 3, 1, 1, GE);
+  c2("3x3 24->32 s2", 24, 32, 20, 44, 3, 2, 1, GE);
+  c2("1x1 16->96 (pw)", 16, 96, 19, 50, 1, 1, 0, R6);
+  c2("1x1 144->24 (pwl)", 144, 24, 17, 40, 1, 1, 0, NO);
+  c2("1x1 960->160", 960, 160, 6, 13, 1, 1, 0, NO);
+  c2("1x1 32->32 pad 1 (dm.3)", 32, 32, 9, 21, 1, 1, 1, GE);
+  c2("5x5 32->32 p1", 32, 32, 15, 33, 5, 1, 1, GE);
+  c2("3x3 40->40 dilation 2", 40, 40, 14, 30, 3, 1, 2, SI, 2);
+  c2("3x3 8->8 (smallest)", 8, 8, 10, 18, 3, 1, 1, NO);
+  c2("3x3 48->80 N=2", 48, 80, 11, 27, 3, 1, 1, GE, 1, 2);
+  c2("3x3 33->17 odd channels", 33, 17, 13, 29, 3, 1, 1, Activation::Sigmoid);
+  c3("3x3x3 32->8 (group_stem)", 32, 8, {6, 12, 39}, 3, 1, 1, GE);
+  c3("3x3x3 8->24 s2 (agg.conv1.0)", 8, 24, {8, 12, 30}, 3, 2, 1, GE);
+  c3("3x3x3 24->24", 24, 24, {6, 12, 20}, 3, 1, 1, GE);
+  c3("1x1x1 80->40 (agg_0)", 80, 40, {6, 12, 39}, 1, 1, 0, GE);
+  return v;
+}
+
+}  // namespace
+
+TEST_CASE("bf16: CPU features and kernel selection") {
+  const simd::CpuFeatures& f = simd::cpu_features();
+  MESSAGE("CPU features: " << f.str() << "; best bf16 kernel: " << std::string(simd::bf16_kernel_name(simd::best_bf16_kernel())));
+  CHECK(simd::bf16_kernel_available(Bf16Kernel::None));
+  if (f.amx()) CHECK(simd::best_bf16_kernel() == Bf16Kernel::Amx);
+  else if (f.avx512bf16) CHECK(simd::best_bf16_kernel() == Bf16Kernel::Avx512Bf16);
+  else CHECK(simd::best_bf16_kernel() == Bf16Kernel::None);
+  CHECK(ops::precision_name(Precision::FP32) == std::string("fp32"));
+  CHECK(ops::parse_precision("bf16") == Precision::BF16);
+  CHECK(ops::parse_precision("fp32") == Precision::FP32);
+  CHECK_THROWS_AS(ops::parse_precision("fp16"), esm::Error);
+}
+
+TEST_CASE("bf16: float32 -> bfloat16 rounding (round to nearest even)") {
+  CHECK(simd::f32_to_bf16(1.0f) == 0x3f80);
+  CHECK(simd::f32_to_bf16(-2.0f) == 0xc000);
+  // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties to even (1).
+  CHECK(simd::round_to_bf16(1.0f + std::ldexp(1.0f, -8)) == 1.0f);
+  // 1 + 3 * 2^-8 is halfway between 1 + 2^-7 and 1 + 2^-6: ties to even (1 + 2^-6).
+  CHECK(simd::round_to_bf16(1.0f + 3 * std::ldexp(1.0f, -8)) == 1.0f + std::ldexp(1.0f, -6));
+  CHECK(simd::round_to_bf16(1.0f + std::ldexp(1.0f, -8) + std::ldexp(1.0f, -20)) == 1.0f + std::ldexp(1.0f, -7));
+  CHECK(std::isinf(simd::round_to_bf16(INFINITY)));
+  CHECK(std::isnan(simd::round_to_bf16(NAN)));
+  // Relative error bound 2^-8 (unit roundoff of 8 significant bits) over a sweep.
+  double worst = 0;
+  for (float v = 1e-3f; v < 1e3f; v *= 1.0001f) worst = std::max(worst, double(std::fabs(simd::round_to_bf16(v) - v) / v));
+  CHECK(worst <= std::ldexp(1.0, -8));  // half an ulp of 8 significant bits
+}
+
+TEST_CASE("bf16: every kernel against the reference on bf16-rounded inputs and on float32 inputs") {
+  const auto ks = kernels_here("bf16 vs reference");
+  for (const Case& c : bf16_cases()) {
+    const Prepared P = prepare(c);
+    const Tensor ref32 = run(c, P.x, P.w, P.b, true);
+    const Tensor refbf = run(c, bf16_rounded(P.x), bf16_rounded(P.w), P.b, true);
+    const bool dispatched = ops::bf16_conv_eligible(op_of(c), geom_of(c));
+    for (Bf16Kernel k : ks) {
+      ops::ScopedPrecision prec(Precision::BF16);
+      ops::ScopedBf16Kernel kern(k);
+      // Through the dispatcher where it takes the bf16 path, else the kernel directly.
+      const Tensor y = dispatched ? run(c, P.x, P.w, P.b) : run_kernel(c, P, k);
+      CAPTURE(c.name);
+      const std::string kname = simd::bf16_kernel_name(k);
+      CAPTURE(kname);
+      if (dispatched) CHECK(ops::last_conv_path(op_of(c)) == path_of(k));
+      const Diff a = compare(y, refbf, 2e-5, 2e-5);
+      const Diff b = compare(y, ref32, 0.02, 0.01);
+      MESSAGE(c.name << " [" << kname << "]: vs bf16-input ref max " << a.max_abs
+                     << ", vs fp32 ref max " << b.max_abs << " rms " << b.rms);
+      CHECK(a.max_excess <= 0);
+      CHECK(b.max_excess <= 0);
+      CHECK(b.rms <= 0.003);
+    }
+  }
+}
+
+TEST_CASE("bf16: AMX and AVX512-BF16 agree; results independent of threads and of chunking") {
+  const auto ks = kernels_here("bf16 kernel agreement");
+  for (const Case& c : bf16_cases()) {
+    const Prepared P = prepare(c);
+    std::vector<Tensor> outs;
+    for (Bf16Kernel k : ks) {
+      const int saved = esm::num_threads();
+      esm::set_num_threads(1);
+      const Tensor y1 = run_kernel(c, P, k);
+      esm::set_num_threads(2);
+      const Tensor y2 = run_kernel(c, P, k);
+      esm::set_num_threads(saved);
+      CAPTURE(c.name);
+      const std::string kname = simd::bf16_kernel_name(k);
+      CAPTURE(kname);
+      CHECK(same_bits(y1, y2));
+      // Chunked (a tiny input-copy budget): same bits.
+      CHECK(same_bits(y1, run_kernel(c, P, k, /*max_buffer_floats=*/2000)));
+      outs.push_back(y1);
+    }
+    if (outs.size() == 2) {
+      CAPTURE(c.name);
+      CHECK(compare(outs[0], outs[1], 2e-5, 2e-5).max_excess <= 0);
+    }
+  }
+}
+
+TEST_CASE("bf16: float32 fallback, float32-only convs, reference policy") {
+  const Case c = bf16_cases()[2];
+  const Prepared P = prepare(c);
+  const Tensor y32 = run(c, P.x, P.w, P.b);
+  const ConvPath p32 = ops::last_conv_path(ConvOp::Conv2d);
+  CHECK(p32 == ConvPath::Gemm);
+  {
+    // No bf16 kernel: Precision::BF16 runs the float32 path, bit for bit.
+    ops::ScopedPrecision prec(Precision::BF16);
+    ops::ScopedBf16Kernel kern(Bf16Kernel::None);
+    CHECK(same_bits(run(c, P.x, P.w, P.b), y32));
+    CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Gemm);
+  }
+  {
+    // The reference policy wins over BF16.
+    ops::ScopedPrecision prec(Precision::BF16);
+    ops::ScopedPathPolicy ref(ops::PathPolicy::ForceReference);
+    CHECK(same_bits(run(c, P.x, P.w, P.b), run(c, P.x, P.w, P.b, true)));
+    CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Reference);
+  }
+  // Convs that stay float32 under BF16: depthwise, groups 2, too few channels, transposed.
+  std::vector<Case> fp32_only;
+  {
+    Case d;
+    d.name = "depthwise 32", d.cin = 32, d.cout = 32, d.groups = 32, d.in = {12, 30};
+    fp32_only.push_back(d);
+    Case g2 = d;
+    g2.name = "groups 2", g2.groups = 2;
+    fp32_only.push_back(g2);
+    Case s = d;
+    s.name = "3->32 stem", s.cin = 3, s.groups = 1, s.stride = 2;
+    fp32_only.push_back(s);
+    Case o = d;
+    o.name = "16->1 tail", o.cin = 16, o.cout = 1, o.groups = 1;
+    fp32_only.push_back(o);
+    Case pw = d;
+    pw.name = "1x1 32->192 (Cin < kBf16MinPointwiseCin)", pw.cin = 32, pw.cout = 192, pw.groups = 1, pw.k = 1;
+    pw.pad = 0;
+    fp32_only.push_back(pw);
+  }
+  for (const Case& f : fp32_only) {
+    const Prepared Q = prepare(f);
+    const Tensor a = run(f, Q.x, Q.w, Q.b);
+    ops::ScopedPrecision prec(Precision::BF16);
+    CAPTURE(f.name);
+    CHECK(same_bits(run(f, Q.x, Q.w, Q.b), a));
+    const ConvPath p = ops::last_conv_path(ConvOp::Conv2d);
+    CHECK(p != ConvPath::Bf16Amx);
+    CHECK(p != ConvPath::Bf16Avx512);
+  }
+  {
+    const Tensor x = random_tensor(Shape{1, 32, 10, 20}, 3), w = random_tensor(Shape{32, 16, 4, 4}, 4, 0.05f);
+    const Tensor b = random_tensor(Shape{16}, 5);
+    ops::ConvTranspose2dParams p;
+    p.stride_h = p.stride_w = 2;
+    p.pad_h = p.pad_w = 1;
+    const Tensor a = ops::conv_transpose2d(x, w, &b, p);
+    ops::ScopedPrecision prec(Precision::BF16);
+    CHECK(same_bits(ops::conv_transpose2d(x, w, &b, p), a));
+    CHECK(ops::last_conv_path(ConvOp::ConvTranspose2d) == ConvPath::TransposedPhase);
+  }
+  // Forcing a kernel this machine lacks is an esm::Error, not a crash.
+  for (Bf16Kernel k : {Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16}) {
+    if (simd::bf16_kernel_available(k)) continue;
+    ops::ScopedPrecision prec(Precision::BF16);
+    ops::ScopedBf16Kernel kern(k);
+    CHECK_THROWS_AS(run(c, P.x, P.w, P.b), esm::Error);
+  }
+}
+
+TEST_CASE("bf16: prepacked weights (the model's path) equal per-call packing") {
+  const auto ks = kernels_here("bf16 prepacked");
+  const Case c = bf16_cases()[3];
+  const Prepared P = prepare(c);
+  for (Bf16Kernel k : ks) {
+    ops::ScopedPrecision prec(Precision::BF16);
+    ops::ScopedBf16Kernel kern(k);
+    const Tensor a = run(c, P.x, P.w, P.b);
+    auto W = simd::pack_bf16_weights(P.w.data<float>(), c.cout, c.cin, c.k * c.k);
+    ops::Conv2dParams p;
+    p.stride_h = p.stride_w = c.stride;
+    p.pad_h = p.pad_w = c.pad;
+    p.act = c.act;
+    Tensor y = Tensor::zeros(a.shape());
+    ops::detail::conv2d_dispatch(P.x, P.w, &P.b, y, p, W.get());
+    CHECK(same_bits(a, y));
+  }
+}
+
+TEST_CASE("bf16: model level (synthetic S-gwc): fp32 unchanged, bf16 close") {
+  esm::ModelConfig cfg;
+  cfg.variant = esm::Variant::S;
+  esm::Model m = esm::Model::synthetic(cfg);
+  CHECK(m.precision() == ops::default_precision());
+  m.set_precision(Precision::FP32);
+  const Tensor l = random_tensor(Shape{1, 3, 64, 128}, 7), r = random_tensor(Shape{1, 3, 64, 128}, 8);
+  const Tensor a = m.infer_tensor(l, r);
+  m.set_precision(Precision::BF16);
+  const Tensor b = m.infer_tensor(l, r);
+  m.set_precision(Precision::FP32);
+  const Tensor a2 = m.infer_tensor(l, r);
+  CHECK(same_bits(a, a2));  // a bf16 run leaves the float32 results untouched
+  if (simd::best_bf16_kernel() == Bf16Kernel::None) {
+    CHECK(same_bits(a, b));
+    MESSAGE("no bf16 kernel on this machine: Precision::BF16 ran float32");
+    return;
+  }
+  // Synthetic weights give large, meaningless disparities (hundreds of px);
+  // bf16 must stay within 1% of the output range on average.
+  const float* pa = a.data<float>();
+  const float* pb = b.data<float>();
+  double lo = 1e30, hi = -1e30, sum = 0;
+  for (int64_t i = 0; i < a.numel(); ++i) {
+    lo = std::min(lo, double(pa[i])), hi = std::max(hi, double(pa[i]));
+    sum += std::fabs(double(pa[i]) - double(pb[i]));
+  }
+  const double mean = sum / double(a.numel());
+  MESSAGE("synthetic S-gwc 64x128: output range " << lo << " .. " << hi << ", mean |bf16 - fp32| " << mean);
+  CHECK(std::isfinite(mean));
+  CHECK(mean <= 0.01 * (hi - lo) + 1e-3);
+}
