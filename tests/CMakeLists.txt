@@ -25,6 +25,16 @@ if(TARGET test_cli AND ESM_BUILD_EXAMPLES AND TARGET esm-depth)
   target_compile_definitions(test_cli PRIVATE ESM_TEST_TOOLS=1)
 endif()
 
+# test_hostile runs the tools on hostile input too (it skips those not built).
+if(TARGET test_hostile AND ESM_BUILD_EXAMPLES AND TARGET esm-depth)
+  add_dependencies(test_hostile esm-depth esm-convert esm-eval)
+endif()
+
+# test_eval runs esm-eval as a subprocess (it skips those checks when the tool is not built).
+if(TARGET test_eval AND ESM_BUILD_EXAMPLES AND TARGET esm-eval)
+  add_dependencies(test_eval esm-eval)
+endif()
+
 # Packaging: install into a temporary prefix and build examples/consumer with find_package(esm).
 if(ESM_INSTALL)
   add_test(NAME install_consumer

@@ -8,10 +8,14 @@
 // and right with zeros (after normalisation) to multiples of 32, runs the
 // network and crops the result back to the input size.
 //
-// Buffers: activations come from an esm::Arena owned by the Model, and the
-// padded input tensors are kept, so repeated calls at one resolution reuse
-// the same memory. Not yet allocation-free: the backbone and a few op
-// outputs still allocate per call, and infer() returns a fresh Disparity.
+// Buffers: activations come from an esm::Arena owned by the Model, planned
+// from the tensor lifetimes of the first run at a resolution (core/arena.h:
+// it holds about the peak of simultaneously live activations: 52 MB for
+// S-gwc and 125 MB for L-gwc at KITTI's 1242x375), and the padded input
+// tensors are kept. After the first call at a resolution, infer(left,
+// right, d) with a reused Disparity allocates nothing at all (no heap
+// allocation: tests/test_memory.cpp); infer(left, right) allocates only the
+// returned map. Kept stages (deep copies) and a profiler allocate.
 //
 // Threads: separate Models share no mutable state, so two Models may run in
 // two threads at the same time (each op also uses OpenMP inside). One Model
@@ -25,8 +29,8 @@
 // Limits: infer() refuses (ResourceLimit, before allocating anything) an
 // input whose padded size exceeds max_pixels() -- default
 // kDefaultMaxPixels = 8 Mpx (8388608; a 3840x2160 frame pads to 3840x2176
-// and fits). Activations take roughly 2 KB (S), 1 KB (M) and 6 KB (L) per
-// padded pixel, so the default bounds the arena to ~15-50 GB; lower it with
+// and fits). Activations take roughly 2 KB (S), 4 KB (M) and 6 KB (L) per
+// padded pixel, so the default bounds them to ~16-50 GB; lower it with
 // set_max_pixels(n) on small machines, set_max_pixels(0) removes the limit.
 // The same limit applies to infer_tensor().
 //
@@ -181,6 +185,15 @@ class Model {
 
   // Disparity in pixels at the input resolution.
   Disparity infer(const Image& left, const Image& right) {
+    Disparity d;
+    infer(left, right, d);
+    return d;
+  }
+
+  // The same into `d`, reusing its storage: repeated calls at one size
+  // allocate nothing after the first (the arena is planned, model/api.h
+  // "Buffers"), unless stages are kept or a profiler is set.
+  void infer(const Image& left, const Image& right, Disparity& d) {
     detail::check_image(left, "left");
     detail::check_image(right, "right");
     ESM_REQUIRE(left.width == right.width && left.height == right.height, ErrorCode::ShapeMismatch,
@@ -191,7 +204,7 @@ class Model {
     const int64_t H = left.height, W = left.width;
     const int64_t min_side = detail::min_padded_side(s.cfg.variant);
     const int64_t Hp = std::max(detail::round_up32(H), min_side), Wp = std::max(detail::round_up32(W), min_side);
-    check_pixels(s, Hp, Wp, str_cat(W, "x", H, " images (padded to ", Wp, "x", Hp, ")"));
+    if (!pixels_fit(s, Hp, Wp)) check_pixels(s, Hp, Wp, str_cat(W, "x", H, " images (padded to ", Wp, "x", Hp, ")"));
     const Shape in{1, 3, Hp, Wp};
     if (!s.left_in.defined() || s.left_in.shape() != in) {
       s.left_in = Tensor::zeros(in);
@@ -201,14 +214,12 @@ class Model {
     detail::normalise_into(left, s.left_in, top);
     detail::normalise_into(right, s.right_in, top);
     Tensor full = run(s.left_in, s.right_in, model::ForwardOptions());
-    Disparity d;
     d.width = left.width;
     d.height = left.height;
     d.values.resize(static_cast<std::size_t>(H * W));
     const float* p = full.data<float>();
     for (int64_t y = 0; y < H; ++y)
       std::copy(p + (top + y) * Wp, p + (top + y) * Wp + W, d.values.begin() + y * W);
-    return d;
   }
 
   // Normalised, padded [1, 3, H, W] (H, W multiples of 32) -> final [1, H, W] (pixels, times 4).
@@ -247,12 +258,25 @@ class Model {
   }
   int64_t max_pixels() const { return state().max_pixels; }
 
+  // Arithmetic of the network's dense convolutions (ops/dispatch.h,
+  // "Precision"): Precision::FP32 (the default unless ESM_PRECISION=bf16 is
+  // set) or Precision::BF16 (bf16 weights and inputs, float32 accumulation,
+  // on AMX or AVX512-BF16 when this CPU has them, else float32 anyway).
+  // The bf16 weights are packed once, on the first BF16 run, and kept.
+  // Not synchronised, like the other setters.
+  void set_precision(ops::Precision p) { state().precision = p; }
+  ops::Precision precision() const { return state().precision; }
+
   // Bytes the activation arena holds (stable across calls at one size).
   std::size_t arena_bytes() const { return state().arena.reserved(); }
 
  private:
   struct State {
-    State(const ModelConfig& c, std::map<std::string, Tensor> w) : cfg(c), ws(std::move(w)), net(ws, c) {}
+    // The layers keep what they need (BatchNorm folded): the checkpoint
+    // tensors are released once they are built (S: 3.6 MB, L: 27 MB).
+    State(const ModelConfig& c, std::map<std::string, Tensor> w) : cfg(c), ws(std::move(w)), net(ws, c) {
+      ws = model::WeightStore();
+    }
     ModelConfig cfg;
     model::WeightStore ws;
     model::EsmStereoNet net;
@@ -263,6 +287,7 @@ class Model {
     std::mutex mu;  // held by infer* for the whole call
     std::map<std::string, Tensor> stages;
     Profiler* profiler = nullptr;
+    ops::Precision precision = ops::default_precision();
   };
 
   Model() = default;
@@ -275,11 +300,15 @@ class Model {
     return *s_;
   }
 
+  // Whether an Hp x Wp padded input fits max_pixels (check_pixels throws
+  // otherwise; its message is only built then, so a passing check allocates nothing).
+  static bool pixels_fit(const State& s, int64_t Hp, int64_t Wp) { return s.max_pixels == 0 || Hp * Wp <= s.max_pixels; }
+
   // ResourceLimit unless an Hp x Wp padded input fits max_pixels.
   static void check_pixels(const State& s, int64_t Hp, int64_t Wp, const std::string& what) {
     ESM_REQUIRE(s.max_pixels == 0 || Hp * Wp <= s.max_pixels, ErrorCode::ResourceLimit, "infer: ", what, " are ",
                 Hp * Wp, " pixels, more than the limit of ", s.max_pixels,
-                " (Model::set_max_pixels; activations need ~1-6 KB per pixel)");
+                " (Model::set_max_pixels; activations need ~110 B (S) to ~260 B (L) per pixel)");
   }
 
   // The result is an arena view, valid until the next run. Callers hold s.mu.
@@ -287,12 +316,13 @@ class Model {
     State& s = state();
     if (left.defined() && left.rank() == 4) {
       const int64_t H = left.dim(2), W = left.dim(3), min_side = detail::min_padded_side(s.cfg.variant);
-      check_pixels(s, H, W, str_cat("input tensors of ", W, "x", H));
+      if (!pixels_fit(s, H, W)) check_pixels(s, H, W, str_cat("input tensors of ", W, "x", H));
       ESM_REQUIRE(H >= min_side && W >= min_side, ErrorCode::ShapeMismatch, "infer: the ", s.cfg.name(),
                   " model needs padded inputs of at least ", min_side, "x", min_side, ", got ", W, "x", H,
                   " (infer() pads small images itself)");
     }
     s.arena.reset();
+    const ops::ScopedPrecision precision(s.precision);  // this thread's convs, for this run
     model::RunContext ctx;
     ctx.arena = &s.arena;
     ctx.profiler = s.profiler;
@@ -301,7 +331,9 @@ class Model {
       s.stages.clear();
       ctx.stages = &s.stages;
     }
-    return s.net.forward(left, right, ctx, opt);
+    Tensor out = s.net.forward(left, right, ctx, opt);
+    s.arena.plan();  // a run off the arena's plan is planned now, in this call, not at the next one's start
+    return out;
   }
 
   std::unique_ptr<State> s_;
