@@ -93,6 +93,51 @@ if(ESM_BUILD_TESTS)
 endif()
 
 # ---------------------------------------------------------------------------
+# Optional CUDA backend (kernels/cuda, static library esm::cuda): ON by
+# default when a working CUDA compiler is found, and off (with a note)
+# otherwise. The header-only CPU library never needs it. After the tools
+# and tests (it links esm-depth/esm-bench and adds test_cuda_device), before
+# the install rules (which export esm::cuda when it exists).
+include(CheckLanguage)
+if((NOT DEFINED ESM_CUDA OR ESM_CUDA) AND (NOT DEFINED CMAKE_CUDA_COMPILER OR EXISTS "${CMAKE_CUDA_COMPILER}"))
+  check_language(CUDA)
+endif()
+set(_esm_have_cuda OFF)
+if(CMAKE_CUDA_COMPILER AND EXISTS "${CMAKE_CUDA_COMPILER}")
+  set(_esm_have_cuda ON)
+endif()
+option(ESM_CUDA "Build the CUDA backend (kernels/cuda -> esm::cuda)" ${_esm_have_cuda})
+if(ESM_CUDA AND NOT _esm_have_cuda)
+  message(STATUS "ESM_CUDA: no usable CUDA compiler (CMAKE_CUDA_COMPILER='${CMAKE_CUDA_COMPILER}'), backend disabled")
+  set(ESM_CUDA OFF CACHE BOOL "Build the CUDA backend (kernels/cuda -> esm::cuda)" FORCE)
+endif()
+if(ESM_CUDA)
+  if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
+    set(CMAKE_CUDA_ARCHITECTURES "87;90")
+  endif()
+  enable_language(CUDA)
+  add_subdirectory(kernels/cuda)
+  message(STATUS "ESM_CUDA: CUDA backend on (architectures ${CMAKE_CUDA_ARCHITECTURES})")
+  # `--device cuda` in the tools (examples/common/device.h); test_cli and
+  # test_cuda_cli then expect the CUDA build's messages.
+  foreach(_t esm-depth esm-bench test_cuda_cli)
+    if(TARGET ${_t})
+      target_link_libraries(${_t} PRIVATE esm::cuda)
+      target_compile_definitions(${_t} PRIVATE ESM_HAVE_CUDA=1)
+    endif()
+  endforeach()
+  if(TARGET test_cli)
+    target_compile_definitions(test_cli PRIVATE ESM_HAVE_CUDA=1)
+  endif()
+endif()
+# tests/test_cuda_cli.cpp runs the tools (with or without the backend).
+foreach(_t esm-depth esm-bench)
+  if(TARGET test_cuda_cli AND TARGET ${_t})
+    add_dependencies(test_cuda_cli ${_t})
+  endif()
+endforeach()
+
+# ---------------------------------------------------------------------------
 # Install: headers, the tools that were built, an exported CMake package
 # (find_package(esm) -> esm::esm, and esm::cuda when the CUDA backend is
 # built) and a pkg-config file. Keep this block last: it reads the final

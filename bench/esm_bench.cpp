@@ -3,7 +3,8 @@
 //   esm-bench --weights W.esmw|W.ckpt            weights from a file, or
 //   esm-bench --variant S-gwc [--zero-weights]   synthetic weights (seed 2024)
 //     [--height 384 --width 1248] [--threads 2] [--runs 5] [--warmup 1]
-//     [--device cpu|cuda] [--seed 2024] [--max-disp 192] [--no-stages] [--layers]
+//     [--device cpu [--precision fp32|bf16] | --device cuda [--precision fp32|fp16] [--cuda-graph]]
+//     [--seed 2024] [--max-disp 192] [--no-stages] [--layers]
 //     [--dump-output OUT.npy|OUT.pfm] [--dump-input IN.npy] [--serve]
 //
 // Weights: --weights loads an ESMW file or a PyTorch checkpoint (as
@@ -41,11 +42,20 @@
 // a line: `run` times one run and prints `run_ms=<x>`; `quit` (or end of
 // input) prints the summary line and exits. Stages are not run.
 //
+// --device cuda (a build with ESM_CUDA, examples/common/device.h): the same
+// weights and input on esm::cuda::DeviceModel, float32 or (--precision fp16)
+// float16 activations, optionally replayed as a CUDA Graph (--cuda-graph).
+// The input pair is uploaded once (DeviceModel::prepare); a timed run is one
+// forward pass on it, launch + execution + stream synchronisation, host
+// clock (as timing PyTorch with torch.cuda.synchronize()). The CUDA-event
+// device time of each run is printed too. No stage breakdown (CPU only).
+//
 // --dump-output writes the first run's disparity [1, H, W] as .npy
 // (float32) or .pfm; --dump-input writes the two inputs as one .npy [2, 3, H, W].
 #include <esm/esm.h>
 
 #include "../examples/common/cli.h"
+#include "../examples/common/device.h"
 
 #include <algorithm>
 #include <chrono>
@@ -53,6 +63,7 @@
 #include <cstdio>
 #include <iostream>
 #include <map>
+#include <memory>
 #include <string>
 #include <utility>
 #include <vector>
@@ -156,11 +167,83 @@ void dump_input(const std::string& path, const esm::Tensor& l, const esm::Tensor
 // Weights.
 
 // All-zero weights for every tensor of the variant (--zero-weights).
-esm::Model zero_model(const esm::ModelConfig& cfg) {
+std::map<std::string, esm::Tensor> zero_weights(const esm::ModelConfig& cfg) {
   std::map<std::string, esm::Tensor> w;
   for (const esm::TensorSpec& s : esm::model::model_param_specs(cfg)) w[s.name] = esm::Tensor::zeros(s.shape);
-  return esm::Model::from_weights(cfg, std::move(w));
+  return w;
 }
+
+// The network on the chosen device (--device): esm::Model, or
+// esm::cuda::DeviceModel with its input uploaded once.
+class Net {
+ public:
+  explicit Net(esm::Model m) : cpu_(std::make_unique<esm::Model>(std::move(m))) {}
+#if defined(ESM_HAVE_CUDA)
+  explicit Net(esm::cuda::DeviceModel m) : gpu_(std::make_unique<esm::cuda::DeviceModel>(std::move(m))) {}
+#endif
+  esm::Model* cpu() { return cpu_.get(); }
+  const esm::ModelConfig& config() const {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->config();
+#endif
+    return cpu_->config();
+  }
+  // The whole network on (left, right), with its output (used for --dump-output).
+  esm::Tensor infer_tensor(const esm::Tensor& left, const esm::Tensor& right) {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->infer_tensor(left, right);
+#endif
+    return cpu_->infer_tensor(left, right);
+  }
+  // One timed run: the CPU model's infer_tensor, or a device forward pass on
+  // the pair given to prepare().
+  void prepare(const esm::Tensor& left, const esm::Tensor& right) {
+    left_ = left, right_ = right;
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) gpu_->prepare(left, right);
+#endif
+  }
+  // Returns the CPU model's output; nothing on cuda (the output stays on the device).
+  esm::Tensor run() {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) {
+      gpu_->forward();
+      return esm::Tensor();
+    }
+#endif
+    return cpu_->infer_tensor(left_, right_);
+  }
+  // CUDA-event time of one device pass (cuda only).
+  double device_ms() {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->forward_device_ms();
+#endif
+    return 0;
+  }
+  std::size_t arena_bytes() const {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->arena_bytes();
+#endif
+    return cpu_->arena_bytes();
+  }
+  std::string where(int threads) const {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return esm_cli::cuda_description(*gpu_);
+#endif
+    return esm::str_cat("cpu, threads ", threads, " (OpenMP max ", esm::num_threads(), "), precision ",
+                        esm::ops::precision_name(cpu_->precision()),
+                        cpu_->precision() == esm::ops::Precision::BF16
+                            ? esm::str_cat(" (", esm::ops::simd::bf16_kernel_name(esm::ops::simd::best_bf16_kernel()), ")")
+                            : std::string());
+  }
+
+ private:
+  std::unique_ptr<esm::Model> cpu_;
+#if defined(ESM_HAVE_CUDA)
+  std::unique_ptr<esm::cuda::DeviceModel> gpu_;
+#endif
+  esm::Tensor left_, right_;
+};
 
 // ---------------------------------------------------------------------------
 // The stage breakdown, through the model's Profiler hook (RunContext::profiler).
@@ -221,8 +304,8 @@ void run_stages(esm::Model& model, const esm::Tensor& left, const esm::Tensor& r
 const char* kUsage =
     "usage: esm-bench (--weights W.esmw|W.ckpt | --variant S-gwc [--zero-weights] [--seed 2024] [--max-disp 192])\n"
     "                 [--height 384] [--width 1248] [--threads 2] [--runs 5] [--warmup 1]\n"
-    "                 [--device cpu|cuda] [--no-stages] [--layers] [--dump-output OUT.npy|OUT.pfm] [--dump-input IN.npy]\n"
-    "                 [--serve]\n"
+    "                 [--device cpu|cuda [--precision fp32|fp16] [--cuda-graph]] [--precision fp32|bf16 (cpu)]\n"
+    "                 [--no-stages] [--layers] [--dump-output OUT.npy|OUT.pfm] [--dump-input IN.npy] [--serve]\n"
     "Times the whole network on a deterministic synthetic input (see the source header);\n"
     "the last line is `median_ms=<x> min_ms=<y> max_ms=<z>`.\n"
     "When OMP_WAIT_POLICY is unset, esm-bench sets it to PASSIVE and re-executes itself once\n"
@@ -246,19 +329,15 @@ int main(int argc, char** argv) {
     }
     const esm_cli::Args args(argc, argv,
                              {"--weights", "--variant", "--height", "--width", "--threads", "--runs", "--warmup",
-                              "--device", "--seed", "--max-disp", "--dump-output", "--dump-input"},
-                             {"--zero-weights", "--no-stages", "--layers", "--serve"});
-    const std::string device = args.get("--device", "cpu");
-    ESM_REQUIRE(device == "cpu" || device == "cuda", esm::ErrorCode::InvalidArgument, "--device must be cpu or cuda, got '",
-                device, "'");
-    if (device == "cuda") {
-#if defined(ESM_HAVE_CUDA)
-      esm::fail(esm::ErrorCode::Unsupported, "--device cuda: esm-bench does not drive the CUDA backend yet");
-#else
-      esm::fail(esm::ErrorCode::Unsupported,
-                "--device cuda: this esm was built without CUDA (no CUDA backend); use --device cpu");
-#endif
-    }
+                              "--device", "--precision", "--seed", "--max-disp", "--dump-output", "--dump-input"},
+                             {"--zero-weights", "--no-stages", "--layers", "--serve", "--cuda-graph"});
+    const esm_cli::DeviceChoice device = esm_cli::device_choice(args, "esm-bench");
+    // The CPU's precisions (device_choice checked the CUDA ones).
+    ESM_REQUIRE(device.cuda || device.precision == "fp32" || device.precision == "bf16",
+                esm::ErrorCode::InvalidArgument, "--precision on --device cpu must be fp32 or bf16, got '",
+                device.precision, "'");
+    ESM_REQUIRE(!(device.cuda && args.has("--layers")), esm::ErrorCode::InvalidArgument,
+                "--layers is CPU only (the per-layer profile comes from esm::Profiler)");
     ESM_REQUIRE(args.has("--weights") != args.has("--variant"), esm::ErrorCode::InvalidArgument,
                 "give exactly one of --weights FILE or --variant NAME (e.g. S-gwc)");
     ESM_REQUIRE(!(args.has("--weights") && (args.has("--zero-weights") || args.has("--seed") || args.has("--max-disp"))),
@@ -278,7 +357,7 @@ int main(int argc, char** argv) {
       ESM_REQUIRE(ends_with(args.get("--dump-input"), ".npy"), esm::ErrorCode::InvalidArgument, "--dump-input '",
                   args.get("--dump-input"), "': the name must end in .npy");
     const bool serve = args.has("--serve");
-    const bool stages = !args.has("--no-stages") && !serve;
+    const bool stages = !args.has("--no-stages") && !serve && !device.cuda;
     const double seed_d = args.number("--seed", 2024);
     ESM_REQUIRE(seed_d >= 0 && seed_d == std::floor(seed_d) && seed_d < 9007199254740992.0,
                 esm::ErrorCode::InvalidArgument, "--seed needs a non-negative integer, got '", args.get("--seed"), "'");
@@ -287,40 +366,63 @@ int main(int argc, char** argv) {
     esm::set_num_threads(threads);
     const auto tl = Clock::now();
     std::string source;
-    esm::Model model = [&]() {
+    // On the CPU, or (--device cuda; device_choice refused it in a build without CUDA) the GPU.
+#if defined(ESM_HAVE_CUDA)
+    const esm::cuda::DeviceOptions cuda_opt = esm_cli::cuda_options(device);
+#endif
+    auto from_weights = [&](const esm::ModelConfig& c, std::map<std::string, esm::Tensor> w) {
+#if defined(ESM_HAVE_CUDA)
+      if (device.cuda) return Net(esm::cuda::DeviceModel::from_weights(c, std::move(w), cuda_opt));
+#endif
+      return Net(esm::Model::from_weights(c, std::move(w)));
+    };
+    Net model = [&]() {
       if (args.has("--weights")) {
         source = "weights " + args.get("--weights");
-        return esm::Model::load(args.get("--weights"));
+#if defined(ESM_HAVE_CUDA)
+        if (device.cuda) return Net(esm::cuda::DeviceModel::load(args.get("--weights"), cuda_opt));
+#endif
+        return Net(esm::Model::load(args.get("--weights")));
       }
-      const esm::ModelConfig cfg =
+      const esm::ModelConfig c =
           esm::model_config_from_name(args.get("--variant"), args.integer("--max-disp", 192, 1, 4096));
       if (args.has("--zero-weights")) {
         source = "zero weights";
-        return zero_model(cfg);
+        return from_weights(c, zero_weights(c));
       }
       source = "synthetic weights, seed " + std::to_string(seed);
-      return esm::Model::synthetic(cfg, seed);
+      std::vector<std::pair<std::string, std::vector<int64_t>>> specs;
+      for (const esm::TensorSpec& t : esm::model::model_param_specs(c)) specs.emplace_back(t.name, t.shape.to_vector());
+      return from_weights(c, esm::model::synthetic_weights(specs, seed));  // = Model::synthetic(c, seed)
     }();
+    // --precision bf16 on the CPU: the dense convs in bfloat16 (ops/dispatch.h, "Precision").
+    // Without --precision the model keeps its default (ESM_PRECISION, else fp32).
+    if (model.cpu() && args.has("--precision"))
+      model.cpu()->set_precision(esm::ops::parse_precision(device.precision, "--precision"));
     const esm::ModelConfig cfg = model.config();
     const double load_ms = ms_since(tl);
     const auto in = make_input(H, W);
 
     std::printf("esm-bench %s: ESMStereo %s (max disparity %d), %s\n", ESM_VERSION_STRING, cfg.name().c_str(),
                 cfg.max_disp, source.c_str());
-    std::printf("  input 1x3x%dx%d (synthetic, normalised), device cpu, threads %d (OpenMP max %d), load %.1f ms\n", H,
-                W, threads, esm::num_threads(), load_ms);
+    std::printf("  input 1x3x%dx%d (synthetic, normalised), device %s, load %.1f ms\n", H, W,
+                model.where(threads).c_str(), load_ms);
     std::fflush(stdout);
     if (args.has("--dump-input")) dump_input(args.get("--dump-input"), in.first, in.second);
 
     bool dumped = false;
     auto after_first = [&](const esm::Tensor& out) {
-      if (dumped) return;
+      if (dumped || !out.defined()) return;
       dumped = true;
       if (args.has("--dump-output")) dump_output(args.get("--dump-output"), out);
     };
+    // On cuda the timed runs leave their output on the device: the output to
+    // dump comes from one infer_tensor (upload, run, download) first.
+    if (device.cuda && args.has("--dump-output")) after_first(model.infer_tensor(in.first, in.second));
+    model.prepare(in.first, in.second);
     for (int i = 0; i < warmup; ++i) {
       const auto t0 = Clock::now();
-      esm::Tensor out = model.infer_tensor(in.first, in.second);
+      esm::Tensor out = model.run();
       std::printf("warmup %d/%d: %.3f ms\n", i + 1, warmup, ms_since(t0));
       std::fflush(stdout);
       after_first(out);
@@ -336,7 +438,7 @@ int main(int argc, char** argv) {
         ESM_REQUIRE(line == "run", esm::ErrorCode::InvalidArgument, "--serve: unknown command '", line,
                     "' (expected run or quit)");
         const auto t0 = Clock::now();
-        esm::Tensor out = model.infer_tensor(in.first, in.second);
+        esm::Tensor out = model.run();
         const double ms = ms_since(t0);
         times.push_back(ms);
         after_first(out);
@@ -349,7 +451,7 @@ int main(int argc, char** argv) {
 
     for (int i = 0; i < runs; ++i) {
       const auto t0 = Clock::now();
-      esm::Tensor out = model.infer_tensor(in.first, in.second);
+      esm::Tensor out = model.run();
       const double ms = ms_since(t0);
       times.push_back(ms);
       std::printf("run %d/%d: %.3f ms\n", i + 1, runs, ms);
@@ -357,7 +459,13 @@ int main(int argc, char** argv) {
       after_first(out);
     }
     std::printf("arena %.1f MiB\n", static_cast<double>(model.arena_bytes()) / (1024.0 * 1024.0));
-    if (stages) run_stages(model, in.first, in.second, runs, median(times), args.has("--layers"));
+    if (device.cuda) {
+      std::vector<double> dev_ms;
+      for (int i = 0; i < std::min(runs, 10); ++i) dev_ms.push_back(model.device_ms());
+      std::printf("device_ms median=%.3f min=%.3f (CUDA events around %zu forward pass(es))\n", median(dev_ms),
+                  *std::min_element(dev_ms.begin(), dev_ms.end()), dev_ms.size());
+    }
+    if (stages) run_stages(*model.cpu(), in.first, in.second, runs, median(times), args.has("--layers"));
     print_summary(times);
     return 0;
   });

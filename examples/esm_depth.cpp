@@ -2,7 +2,8 @@
 //
 //   esm-depth --weights W --left L --right R [--out-pfm D.pfm] [--out-png16 D.png]
 //             [--out-color C.png] [--fx F --baseline B [--doffs X] | --calib FILE]
-//             [--out-depth Z.pfm] [--out-ply P.ply] [--threads N] [--device cpu|cuda] [--profile]
+//             [--out-depth Z.pfm] [--out-ply P.ply] [--threads N] [--profile]
+//             [--device cpu [--precision fp32|bf16] | --device cuda [--precision fp32|fp16] [--cuda-graph]]
 //   esm-depth --weights W --left-dir A --right-dir B --out-dir C [--list FILE]
 //             [--save pfm,png16,color,depth,ply] [camera flags] [--threads N] [--device D] [--profile]
 //   esm-depth --version | --help
@@ -36,6 +37,7 @@
 #include <esm/esm.h>
 
 #include "common/cli.h"
+#include "common/device.h"
 
 #include <algorithm>
 #include <cctype>
@@ -49,6 +51,7 @@
 #include <functional>
 #include <limits>
 #include <map>
+#include <memory>
 #include <set>
 #include <string>
 #include <vector>
@@ -88,7 +91,12 @@ const char* const kUsage =
     "                     exit code 0: all frames written, 2: some skipped, 1: error / none written\n"
     "options:\n"
     "  --threads N        OpenMP threads (default: all cores, or OMP_NUM_THREADS)\n"
-    "  --device cpu|cuda  where the network runs (default cpu)\n"
+    "  --device cpu|cuda  where the network runs (default cpu; cuda needs a build with ESM_CUDA)\n"
+    "  --precision fp32|bf16|fp16\n"
+    "                     cpu: float32 (default) or bf16 (bfloat16 dense convs, float32 accumulation;\n"
+    "                     AMX / AVX512-BF16 when the CPU has them); with --device cuda: fp32 or fp16\n"
+    "                     (float16 activations, float32 math)\n"
+    "  --cuda-graph       with --device cuda: capture the network once per image size, then replay it\n"
     "  --profile          print a per-stage and per-layer time table\n"
     "  --version, --help\n"
     "environment:\n"
@@ -366,34 +374,61 @@ std::vector<std::string> write_outputs(const OutputPaths& o, const esm::Disparit
 // ---------------------------------------------------------------------------
 // Options shared by both modes.
 
-void check_device(const std::string& dev) {
-  ESM_REQUIRE(dev == "cpu" || dev == "cuda", ErrorCode::InvalidArgument, "--device must be cpu or cuda, got '", dev,
-              "'");
-#if !defined(ESM_HAVE_CUDA)
-  ESM_REQUIRE(dev != "cuda", ErrorCode::Unsupported,
-              "--device cuda: esm-depth was built without CUDA (rebuild with the CUDA backend enabled)");
-#endif
-}
-
-// Puts the model on the requested device.
-void use_device(esm::Model& m, const std::string& dev) {
-  (void)m;
-#if defined(ESM_HAVE_CUDA)
-  // Hook for the CUDA backend (include/esm/cuda/): hand `m` to it here once
-  // it is exposed through esm::Model. Until then refuse rather than quietly
-  // running on the CPU.
-  ESM_REQUIRE(dev != "cuda", ErrorCode::Unsupported,
-              "--device cuda: the CUDA backend is built in but not yet wired into esm-depth");
-#else
-  (void)dev;
-#endif
-}
-
 struct Common {
-  std::string weights, device = "cpu";
+  std::string weights;
+  esm_cli::DeviceChoice device;  // --device, --precision, --cuda-graph (common/device.h)
   int threads = 0;
   bool profile = false;
   Camera cam;
+};
+
+// The network on the chosen device: esm::Model on the CPU, or
+// esm::cuda::DeviceModel (--device cuda, built with ESM_CUDA).
+class Net {
+ public:
+  explicit Net(const Common& c) {
+    if (!c.device.cuda) {
+      cpu_ = std::make_unique<esm::Model>(esm::Model::load(c.weights));
+      // --precision bf16: the dense convs in bfloat16 (AMX / AVX512-BF16 when present, else float32).
+      cpu_->set_precision(esm::ops::parse_precision(c.device.precision, "--precision"));
+      return;
+    }
+#if defined(ESM_HAVE_CUDA)
+    gpu_ = std::make_unique<esm::cuda::DeviceModel>(
+        esm::cuda::DeviceModel::load(c.weights, esm_cli::cuda_options(c.device)));
+#else
+    esm::fail(ErrorCode::Unsupported, "--device cuda: esm-depth was built without CUDA");  // device_choice refused it
+#endif
+  }
+  esm::Disparity infer(const esm::Image& left, const esm::Image& right) {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->infer(left, right);
+#endif
+    return cpu_->infer(left, right);
+  }
+  const esm::ModelConfig& config() const {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return gpu_->config();
+#endif
+    return cpu_->config();
+  }
+  // The CPU model's profiler hook (--profile is refused on cuda).
+  void set_profiler(esm::Profiler* p) {
+    if (cpu_) cpu_->set_profiler(p);
+  }
+  // Where it runs, for the summary line: "2 thread(s)" or the CUDA device.
+  std::string where() const {
+#if defined(ESM_HAVE_CUDA)
+    if (gpu_) return esm_cli::cuda_description(*gpu_);
+#endif
+    return esm::str_cat(esm::num_threads(), " thread(s)");
+  }
+
+ private:
+  std::unique_ptr<esm::Model> cpu_;
+#if defined(ESM_HAVE_CUDA)
+  std::unique_ptr<esm::cuda::DeviceModel> gpu_;
+#endif
 };
 
 Common common_from_args(const esm_cli::Args& a) {
@@ -401,25 +436,28 @@ Common common_from_args(const esm_cli::Args& a) {
   c.weights = a.require("--weights");
   ESM_REQUIRE(!c.weights.empty(), ErrorCode::InvalidArgument, "--weights is empty");
   c.threads = a.has("--threads") ? a.integer("--threads", 0, 1, 4096) : 0;
-  c.device = a.get("--device", "cpu");
-  check_device(c.device);
+  c.device = esm_cli::device_choice(a, "esm-depth");
+  // The CPU's precisions (device_choice checked the CUDA ones).
+  ESM_REQUIRE(c.device.cuda || c.device.precision == "fp32" || c.device.precision == "bf16",
+              ErrorCode::InvalidArgument, "--precision on --device cpu must be fp32 or bf16, got '",
+              c.device.precision, "'");
   c.profile = a.has("--profile");
+  ESM_REQUIRE(!(c.profile && c.device.cuda), ErrorCode::InvalidArgument,
+              "--profile is CPU only; time the CUDA backend with esm-bench --device cuda");
   c.cam = camera_from_args(a);
   return c;
 }
 
-esm::Model load_model(const Common& c) {
+Net load_model(const Common& c) {
   esm::set_num_threads(c.threads);
-  esm::Model m = esm::Model::load(c.weights);
-  use_device(m, c.device);
-  return m;
+  return Net(c);
 }
 
 double ms_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
-void print_profile(const esm::Profiler& prof, const esm::Model& m, int w, int h, double infer_ms_per_run) {
+void print_profile(const esm::Profiler& prof, const Net& m, int w, int h, double infer_ms_per_run) {
   std::printf("\nprofile: ESMStereo %s, %dx%d input, %d thread(s), %d run(s); times per run\n",
               m.config().name().c_str(), w, h, esm::num_threads(), prof.runs());
   if (prof.runs() == 1) std::printf("(a single run includes one-time buffer allocation)\n");
@@ -465,7 +503,7 @@ int run_single(const esm_cli::Args& a) {
   }
 
   const auto t_load = std::chrono::steady_clock::now();
-  esm::Model m = load_model(c);
+  Net m = load_model(c);
   const double load_ms = ms_since(t_load);
   const esm::Image left = esm::io::load_image(left_path);
   const esm::Image right = esm::io::load_image(right_path);
@@ -483,9 +521,9 @@ int run_single(const esm_cli::Args& a) {
 
   const std::vector<std::string> written = o.any() ? write_outputs(o, d, left, c.cam) : std::vector<std::string>();
   const auto range = finite_range(d);
-  std::printf("esm-depth: ESMStereo %s on %dx%d: %.1f ms (%d thread(s); weights loaded in %.1f ms), disparity "
+  std::printf("esm-depth: ESMStereo %s on %dx%d: %.1f ms (%s; weights loaded in %.1f ms), disparity "
               "%.2f..%.2f px\n",
-              m.config().name().c_str(), d.width, d.height, infer_ms, esm::num_threads(), load_ms, range.first,
+              m.config().name().c_str(), d.width, d.height, infer_ms, m.where().c_str(), load_ms, range.first,
               range.second);
   for (const std::string& p : written) std::printf("  wrote %s\n", p.c_str());
   if (c.profile) print_profile(prof, m, d.width, d.height, infer_ms);
@@ -656,7 +694,7 @@ int run_sequence(const esm_cli::Args& a) {
   }
 
   const auto t_load = std::chrono::steady_clock::now();
-  esm::Model m = load_model(c);
+  Net m = load_model(c);
   const double load_ms = ms_since(t_load);
   esm::Profiler prof;
   if (c.profile) m.set_profiler(&prof);
@@ -695,9 +733,9 @@ int run_sequence(const esm_cli::Args& a) {
   progress.finish();
 
   const int ok = static_cast<int>(frames.size()) - failures;
-  std::printf("esm-depth: %zu frame(s), %d written to %s, %d failure(s) skipped; ESMStereo %s, %d thread(s), "
+  std::printf("esm-depth: %zu frame(s), %d written to %s, %d failure(s) skipped; ESMStereo %s, %s, "
               "weights loaded in %.1f ms\n",
-              frames.size(), ok, odir.c_str(), failures, m.config().name().c_str(), esm::num_threads(), load_ms);
+              frames.size(), ok, odir.c_str(), failures, m.config().name().c_str(), m.where().c_str(), load_ms);
   if (ok > 0)
     std::printf("esm-depth: per frame: mean %.1f ms, median %.1f ms (network: mean %.1f ms, median %.1f ms)\n",
                 mean_of(frame_ms), median_of(frame_ms), mean_of(net_ms), median_of(net_ms));
@@ -726,8 +764,8 @@ int main(int argc, char** argv) {
     const esm_cli::Args a(argc, argv,
                           {"--weights", "--left", "--right", "--out-pfm", "--out-png16", "--out-color", "--out-depth",
                            "--out-ply", "--fx", "--baseline", "--doffs", "--calib", "--threads", "--device",
-                           "--left-dir", "--right-dir", "--out-dir", "--list", "--save"},
-                          {"--profile"});
+                           "--precision", "--left-dir", "--right-dir", "--out-dir", "--list", "--save"},
+                          {"--profile", "--cuda-graph"});
     const bool sequence = a.has("--left-dir") || a.has("--right-dir") || a.has("--out-dir") || a.has("--list") ||
                           a.has("--save");
     if (!sequence) return run_single(a);
