@@ -190,19 +190,39 @@ inline PathPolicy policy_from_env() {
   return PathPolicy::Auto;
 }
 
+// A process-wide setting kept in `st` (-1: not yet read from the environment);
+// the first read takes `from_env()`.
+template <class FromEnv>
+inline int process_setting(std::atomic<int>& st, FromEnv from_env) {
+  int v = st.load();
+  if (v < 0) {
+    int expected = -1;
+    st.compare_exchange_strong(expected, int(from_env()));
+    v = st.load();
+  }
+  return v;
+}
+
+// Overrides a thread_local setting (`slot`, -1 = none) for the lifetime of the
+// object; nests.
+class ScopedThreadSetting {
+ public:
+  ScopedThreadSetting(int& slot, int value) : slot_(slot), saved_(slot) { slot_ = value; }
+  ~ScopedThreadSetting() { slot_ = saved_; }
+  ScopedThreadSetting(const ScopedThreadSetting&) = delete;
+  ScopedThreadSetting& operator=(const ScopedThreadSetting&) = delete;
+
+ private:
+  int& slot_;
+  int saved_;
+};
+
 }  // namespace detail
 
 // Process-wide default policy.
 inline void set_path_policy(PathPolicy p) { detail::dispatch_state().policy.store(int(p)); }
 inline PathPolicy default_path_policy() {
-  auto& st = detail::dispatch_state().policy;
-  int v = st.load();
-  if (v < 0) {
-    int expected = -1;
-    st.compare_exchange_strong(expected, int(detail::policy_from_env()));
-    v = st.load();
-  }
-  return PathPolicy(v);
+  return PathPolicy(detail::process_setting(detail::dispatch_state().policy, detail::policy_from_env));
 }
 // The policy a call on this thread uses now.
 inline PathPolicy path_policy() {
@@ -211,30 +231,15 @@ inline PathPolicy path_policy() {
 }
 
 // Overrides the policy on the calling thread for the lifetime of the object (nests).
-class ScopedPathPolicy {
+class ScopedPathPolicy : detail::ScopedThreadSetting {
  public:
-  explicit ScopedPathPolicy(PathPolicy p) : saved_(detail::thread_policy_override()) {
-    detail::thread_policy_override() = int(p);
-  }
-  ~ScopedPathPolicy() { detail::thread_policy_override() = saved_; }
-  ScopedPathPolicy(const ScopedPathPolicy&) = delete;
-  ScopedPathPolicy& operator=(const ScopedPathPolicy&) = delete;
-
- private:
-  int saved_;
+  explicit ScopedPathPolicy(PathPolicy p) : ScopedThreadSetting(detail::thread_policy_override(), int(p)) {}
 };
 
 // Process-wide default precision, and the effective one of this thread.
 inline void set_precision(Precision p) { detail::dispatch_state().precision.store(int(p)); }
 inline Precision default_precision() {
-  auto& st = detail::dispatch_state().precision;
-  int v = st.load();
-  if (v < 0) {
-    int expected = -1;
-    st.compare_exchange_strong(expected, int(detail::precision_from_env()));
-    v = st.load();
-  }
-  return Precision(v);
+  return Precision(detail::process_setting(detail::dispatch_state().precision, detail::precision_from_env));
 }
 inline Precision precision() {
   const int o = detail::thread_precision_override();
@@ -242,17 +247,9 @@ inline Precision precision() {
 }
 
 // Overrides the precision on the calling thread for the lifetime of the object (nests).
-class ScopedPrecision {
+class ScopedPrecision : detail::ScopedThreadSetting {
  public:
-  explicit ScopedPrecision(Precision p) : saved_(detail::thread_precision_override()) {
-    detail::thread_precision_override() = int(p);
-  }
-  ~ScopedPrecision() { detail::thread_precision_override() = saved_; }
-  ScopedPrecision(const ScopedPrecision&) = delete;
-  ScopedPrecision& operator=(const ScopedPrecision&) = delete;
-
- private:
-  int saved_;
+  explicit ScopedPrecision(Precision p) : ScopedThreadSetting(detail::thread_precision_override(), int(p)) {}
 };
 
 // The bf16 kernel BF16 convs use on this thread: the ScopedBf16Kernel override, else the
@@ -261,17 +258,9 @@ inline simd::Bf16Kernel bf16_kernel() {
   const int o = detail::thread_bf16_kernel_override();
   return o >= 0 ? simd::Bf16Kernel(o) : simd::best_bf16_kernel();
 }
-class ScopedBf16Kernel {
+class ScopedBf16Kernel : detail::ScopedThreadSetting {
  public:
-  explicit ScopedBf16Kernel(simd::Bf16Kernel k) : saved_(detail::thread_bf16_kernel_override()) {
-    detail::thread_bf16_kernel_override() = int(k);
-  }
-  ~ScopedBf16Kernel() { detail::thread_bf16_kernel_override() = saved_; }
-  ScopedBf16Kernel(const ScopedBf16Kernel&) = delete;
-  ScopedBf16Kernel& operator=(const ScopedBf16Kernel&) = delete;
-
- private:
-  int saved_;
+  explicit ScopedBf16Kernel(simd::Bf16Kernel k) : ScopedThreadSetting(detail::thread_bf16_kernel_override(), int(k)) {}
 };
 
 // Whether a forward conv with this (validated) geometry runs in bf16 when the

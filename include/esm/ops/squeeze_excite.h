@@ -39,16 +39,16 @@ inline Shape squeeze_excite_output_shape(const Shape& x, const Shape& w_reduce, 
   return x;
 }
 
-// y = x * gate(conv1x1(act(conv1x1(mean_hw(x), w_reduce) + b_reduce), w_expand) + b_expand).
-// b_reduce [R] and b_expand [C] may be nullptr (no bias). `y` may alias `x`.
-inline void squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
-                               const Tensor& w_expand, const Tensor* b_expand, Tensor& y,
-                               const SqueezeExciteParams& p) {
+// Checks every argument of squeeze_excite_{ref,fast} (dtypes, shapes, the
+// optional biases, the output's shape); throws esm::Error on the first bad one.
+inline void check_squeeze_excite_args(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
+                                      const Tensor& w_expand, const Tensor* b_expand, const Tensor& y,
+                                      const SqueezeExciteParams& p) {
   require_f32(x, 4, "squeeze_excite", "x");
   require_f32(w_reduce, 4, "squeeze_excite", "w_reduce");
   require_f32(w_expand, 4, "squeeze_excite", "w_expand");
   const Shape out = squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p);
-  const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3), R = w_reduce.dim(0);
+  const int64_t C = x.dim(1), R = w_reduce.dim(0);
   if (b_reduce) {
     require_f32(*b_reduce, 1, "squeeze_excite", "b_reduce");
     ESM_REQUIRE(b_reduce->dim(0) == R, ErrorCode::ShapeMismatch, "squeeze_excite: b_reduce must be [", R,
@@ -60,6 +60,15 @@ inline void squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const Te
                 "], got ", b_expand->shape().str());
   }
   require_out(y, out, "squeeze_excite");
+}
+
+// y = x * gate(conv1x1(act(conv1x1(mean_hw(x), w_reduce) + b_reduce), w_expand) + b_expand).
+// b_reduce [R] and b_expand [C] may be nullptr (no bias). `y` may alias `x`.
+inline void squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
+                               const Tensor& w_expand, const Tensor* b_expand, Tensor& y,
+                               const SqueezeExciteParams& p) {
+  check_squeeze_excite_args(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
+  const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3), R = w_reduce.dim(0);
 
   const float* px = x.data<float>();
   const float* wr = w_reduce.data<float>();  // [R, C]
@@ -110,22 +119,8 @@ inline Tensor squeeze_excite_ref(const Tensor& x, const Tensor& w_reduce, const 
 inline void squeeze_excite_fast(const Tensor& x, const Tensor& w_reduce, const Tensor* b_reduce,
                                 const Tensor& w_expand, const Tensor* b_expand, Tensor& y,
                                 const SqueezeExciteParams& p) {
-  require_f32(x, 4, "squeeze_excite", "x");
-  require_f32(w_reduce, 4, "squeeze_excite", "w_reduce");
-  require_f32(w_expand, 4, "squeeze_excite", "w_expand");
-  const Shape out = squeeze_excite_output_shape(x.shape(), w_reduce.shape(), w_expand.shape(), p);
+  check_squeeze_excite_args(x, w_reduce, b_reduce, w_expand, b_expand, y, p);
   const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3), R = w_reduce.dim(0);
-  if (b_reduce) {
-    require_f32(*b_reduce, 1, "squeeze_excite", "b_reduce");
-    ESM_REQUIRE(b_reduce->dim(0) == R, ErrorCode::ShapeMismatch, "squeeze_excite: b_reduce must be [", R,
-                "], got ", b_reduce->shape().str());
-  }
-  if (b_expand) {
-    require_f32(*b_expand, 1, "squeeze_excite", "b_expand");
-    ESM_REQUIRE(b_expand->dim(0) == C, ErrorCode::ShapeMismatch, "squeeze_excite: b_expand must be [", C,
-                "], got ", b_expand->shape().str());
-  }
-  require_out(y, out, "squeeze_excite");
   const float* px = x.data<float>();
   const float* wr = w_reduce.data<float>();  // [R, C]
   const float* we = w_expand.data<float>();  // [C, R]
