@@ -19,6 +19,16 @@ inline int num_threads() {
 #endif
 }
 
+// Whether the caller is inside an active parallel region (nested regions
+// then run on one thread; the kernels do not open them).
+inline bool in_parallel() {
+#if defined(_OPENMP)
+  return omp_in_parallel() != 0;
+#else
+  return false;
+#endif
+}
+
 // Sets the number of threads (n <= 0: leave the OpenMP default).
 inline void set_num_threads(int n) {
 #if defined(_OPENMP)

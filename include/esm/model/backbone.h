@@ -312,6 +312,7 @@ class Backbone {
     ConvLayer conv_b;  // DS: conv_pw; IR: conv_dw
     ConvLayer conv_c;  // IR only: conv_pwl (projection)
     bool has_se = false;
+    std::string fused_name_pw_dw, fused_name_all;  // profile names of the fused forms
     Tensor se_w_reduce, se_b_reduce, se_w_expand, se_b_expand;
   };
 
@@ -349,6 +350,8 @@ class Backbone {
       b.conv_c = make_conv(ws, ConvKind::Conv2d, p + ".conv_pwl", p + ".bn3", pw, Activation::None);
       check_shape(b.conv_c, {r.out, r.mid, 1, 1});
     }
+    b.fused_name_pw_dw = p + ".fused(conv_pw+conv_dw)";
+    b.fused_name_all = p + ".fused(conv_pw+conv_dw+conv_pwl)";
     if (r.se_reduce) {
       const int64_t c = r.mid, red = r.se_reduce;
       b.has_se = true;
@@ -392,11 +395,47 @@ class Backbone {
     return y;
   }
 
+  // The fused form of an IR block (ops/inverted_residual.h): pw + dw, and
+  // the projection (+ residual) too when there is no SE between them.
+  // Returns an undefined tensor when the dispatcher says it does not apply.
+  static Tensor run_block_fused(const Block& b, const Tensor& x, const RunContext& ctx) {
+    const bool project = !b.has_se;
+    const Shape xs = x.shape();
+    if (!ops::inverted_residual_fusable(xs, b.row.mid, project ? b.row.out : 0)) return Tensor();
+    const Shape hs = b.conv_b.output_shape(b.conv_a.output_shape(xs));
+    Tensor out = ctx.alloc_uninit(project ? b.conv_c.output_shape(hs) : hs);
+    ops::FusedIRParams fp;
+    fp.act_expand = b.conv_a.act;
+    fp.kernel = b.row.kernel, fp.stride = b.row.stride, fp.pad = b.row.kernel / 2;
+    fp.act_dw = b.conv_b.act;
+    fp.act_project = b.conv_c.act;
+    const bool skip = project && backbone_block_has_skip(b.row);
+    int64_t macs = 0;
+    if (ctx.profiler) macs = b.conv_a.macs(xs) + b.conv_b.macs(b.conv_a.output_shape(xs)) + (project ? b.conv_c.macs(hs) : 0);
+    Profiler::Scope t(ctx.profiler, project ? b.fused_name_all : b.fused_name_pw_dw, false, macs);
+    ops::fused_inverted_residual(x, b.conv_a.weight, &b.conv_a.bias, b.conv_b.weight, &b.conv_b.bias,
+                                 project ? &b.conv_c.weight : nullptr, project ? &b.conv_c.bias : nullptr,
+                                 skip ? &x : nullptr, out, fp);
+    return out;
+  }
+
   // x by value: without a residual it dies after the first conv (the arena reuses it).
   static Tensor run_block(const Block& b, Tensor x, const RunContext& ctx) {
     const bool ir = b.row.type == BlockType::InvertedResidual;
+    if (ir) {
+      Tensor f = run_block_fused(b, x, ctx);
+      if (f.defined() && !b.has_se) return f;  // the whole block
+      if (f.defined()) return finish_block(b, std::move(x), std::move(f), ctx);
+    }
     // DS: dw + BN + act; IR: pw + BN + act, then dw + BN + act
     Tensor h = ir ? expand_depthwise(b, x, ctx) : b.conv_a.forward(x, ctx);
+    return finish_block(b, std::move(x), std::move(h), ctx);
+  }
+
+  // SE (if any), projection, residual: the rest of a block after its first
+  // one (DS) or two (IR) convs produced h.
+  static Tensor finish_block(const Block& b, Tensor x, Tensor h, const RunContext& ctx) {
+    const bool ir = b.row.type == BlockType::InvertedResidual;
     if (!backbone_block_has_skip(b.row)) x = Tensor();
     if (b.has_se) {
       ops::SqueezeExciteParams sp;

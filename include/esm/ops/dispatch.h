@@ -72,9 +72,21 @@ namespace ops {
 
 enum class PathPolicy : uint8_t { Auto = 0, ForceReference, ForceFast };
 enum class ConvOp : uint8_t { Conv2d = 0, ConvTranspose2d, Conv3d, ConvTranspose3d };
-enum class ConvPath : uint8_t { None = 0, Reference, Pointwise, Gemm, Depthwise, TransposedPhase, Bf16Amx, Bf16Avx512 };
+// FusedPwDw: an inverted-residual block's 1x1 expansion + depthwise conv
+// (+ projection) in one pass over row bands (ops/inverted_residual.h).
+enum class ConvPath : uint8_t {
+  None = 0,
+  Reference,
+  Pointwise,
+  Gemm,
+  Depthwise,
+  TransposedPhase,
+  Bf16Amx,
+  Bf16Avx512,
+  FusedPwDw
+};
 constexpr int kNumConvOps = 4;
-constexpr int kNumConvPaths = 8;
+constexpr int kNumConvPaths = 9;
 enum class Precision : uint8_t { FP32 = 0, BF16 };
 // bf16 only for convs with at least this many input and output channels
 // (the kernels pad Cin to 32 and Cout to 16: smaller convs gain nothing).
@@ -125,6 +137,7 @@ inline const char* conv_path_name(ConvPath p) {
     case ConvPath::TransposedPhase: return "transposed-phase";
     case ConvPath::Bf16Amx: return "bf16-amx";
     case ConvPath::Bf16Avx512: return "bf16-avx512";
+    case ConvPath::FusedPwDw: return "fused-pw-dw";
   }
   return "?";
 }
@@ -149,6 +162,7 @@ namespace detail {
 struct DispatchState {
   std::atomic<int> policy{-1};  // -1: not yet read from the environment
   std::atomic<int> precision{-1};  // -1: not yet read from the environment
+  std::atomic<int> fusion{-1};     // -1: not yet read from the environment
   std::atomic<uint64_t> counts[kNumConvOps][kNumConvPaths];
   std::atomic<ConvTraceFn> trace{nullptr};
   std::atomic<void*> trace_user{nullptr};
@@ -168,6 +182,15 @@ inline int& thread_policy_override() {  // -1: none
 inline int& thread_precision_override() {  // -1: none
   thread_local int p = -1;
   return p;
+}
+inline int& thread_fusion_override() {  // -1: none
+  thread_local int f = -1;
+  return f;
+}
+// ESM_FUSION=0 (or off, no) turns the fused block paths off; anything else or unset: on.
+inline int fusion_from_env() {
+  const char* e = std::getenv("ESM_FUSION");
+  return e && (std::strcmp(e, "0") == 0 || std::strcmp(e, "off") == 0 || std::strcmp(e, "no") == 0) ? 0 : 1;
 }
 inline int& thread_bf16_kernel_override() {  // -1: none (best available)
   thread_local int k = -1;
@@ -245,6 +268,19 @@ inline Precision precision() {
   const int o = detail::thread_precision_override();
   return o >= 0 ? Precision(o) : default_precision();
 }
+
+// Fused multi-conv paths (ops/inverted_residual.h): on by default; off gives
+// the separate per-conv paths (same results bit for bit; for comparisons).
+inline void set_fusion(bool on) { detail::dispatch_state().fusion.store(on ? 1 : 0); }
+inline bool fusion_enabled() {
+  const int o = detail::thread_fusion_override();
+  if (o >= 0) return o != 0;
+  return detail::process_setting(detail::dispatch_state().fusion, detail::fusion_from_env) != 0;
+}
+class ScopedFusion : detail::ScopedThreadSetting {
+ public:
+  explicit ScopedFusion(bool on) : ScopedThreadSetting(detail::thread_fusion_override(), on ? 1 : 0) {}
+};
 
 // Overrides the precision on the calling thread for the lifetime of the object (nests).
 class ScopedPrecision : detail::ScopedThreadSetting {

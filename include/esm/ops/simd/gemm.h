@@ -132,6 +132,9 @@ struct TileSeg {
 #ifndef ESM_KUNROLL
 #define ESM_KUNROLL 4
 #endif
+#ifndef ESM_GEMM_PREFETCH
+#define ESM_GEMM_PREFETCH 1
+#endif
 #define ESM_PRAGMA_(x) _Pragma(#x)
 #if defined(__GNUC__) && !defined(__clang__)
 #define ESM_GCC_UNROLL(n) ESM_PRAGMA_(GCC unroll n)
@@ -327,7 +330,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
   const int64_t cout = c.G * c.cout_g;
-  const bool parallel = macs >= kParallelMinMacs && nt > 1;
+  const bool parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
   (void)parallel;
 #if defined(_OPENMP)
 #pragma omp parallel if (parallel)
@@ -395,6 +398,17 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
               Bt = bp;
               ko = nullptr;  // packed: row k at bp + k*kNR
             }
+#if defined(__GNUC__) || defined(__clang__)
+            // The next tile's B rows, into L2: a 1x1 conv's K rows (or a 3x3
+            // conv's Cin*KH rows) are K separate streams, more than the
+            // hardware prefetchers follow, so without this the first panel
+            // of every tile waits on memory.
+            if (ESM_GEMM_PREFETCH && ko && t + 1 < t_end) {
+              const float* Bn = Bt + kNR;
+              for (int64_t k = 0; k < P.K; ++k)
+                for (int v = 0; v < kNV; ++v) __builtin_prefetch(Bn + ko[k] + v * kW, 0, 2);
+            }
+#endif
             for (int64_t p = T.p0; p < T.p1; ++p) {
               const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
               detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr,

@@ -1,0 +1,141 @@
+// esm op: an inverted-residual block's convolutions in one call, fused
+// (ops/simd/fused_ir.h) when the dispatcher allows it.
+//
+//   h   = act_expand(conv1x1(x, w_expand) + b_expand)        x: [1, Cin, H, W] -> [1, Cmid, H, W]
+//   y   = act_dw(depthwise kxk(h, w_dw, stride, pad) + b_dw)                   -> [1, Cmid, OH, OW]
+//   out = y                                   (no projection), or
+//   out = act_project(conv1x1(y, w_project) + b_project) (+ residual)         -> [1, Cout, OH, OW]
+//
+// w_expand: [Cmid, Cin, 1, 1], w_dw: [Cmid, 1, k, k], w_project: [Cout, Cmid, 1, 1].
+//
+// The model calls inverted_residual_fusable() first and runs the separate
+// convs when it says no: with fusion off (ops::set_fusion, ESM_FUSION=0),
+// under PathPolicy::ForceReference (the scalar
+// specification), for batches > 1, when a 1x1 conv would run in bf16 under
+// Precision::BF16, and for small expanded tensors (those stay in cache
+// anyway). The fused result is bit-identical to the separate fast paths
+// (tests/test_fused_ir.cpp), so the golden tolerances do not change.
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/inverted_residual.h directly"
+#endif
+
+#include <chrono>
+#include <cstdint>
+
+namespace esm {
+namespace ops {
+
+struct FusedIRParams {
+  Activation act_expand = Activation::None;
+  int64_t kernel = 3, stride = 1, pad = 1;  // depthwise (square, dilation 1)
+  Activation act_dw = Activation::None;
+  Activation act_project = Activation::None;  // used when w_project is given
+};
+
+// Expanded tensors (Cmid * H * W floats) below this run unfused: 2 Mi
+// floats (8 MB, twice the L2 of the machines in bench/RESULTS.md). Smaller
+// ones stay in cache between the separate convs, and there fusing measured
+// slower in the whole model (S's 1/16-resolution blocks, 0.7-1.1 M floats:
+// 4.3-9.8 ms fused against 4.0-5.9 ms separate). Without the projection (SE blocks: the squeeze needs the whole
+// depthwise output first) only the expanded tensor is saved, and fusing
+// measured a gain only for the largest ones (16 MiB and up; M/L's
+// block1.0.0 at KITTI size is 46 MB).
+constexpr int64_t kFusedIRMinFloats = int64_t(1) << 21;
+constexpr int64_t kFusedIRMinFloatsNoProjection = int64_t(1) << 22;
+
+// Whether fused_inverted_residual runs fused for an input x: [N, Cin, H, W]
+// expanded to `mid` channels (projection to `cout` channels, 0: none).
+inline bool inverted_residual_fusable(const Shape& x, int64_t mid, int64_t cout) {
+  if (path_policy() == PathPolicy::ForceReference || !fusion_enabled()) return false;
+  if (x.rank() != 4 || x[0] != 1) return false;
+  if (mid * x[2] * x[3] < (cout > 0 ? kFusedIRMinFloats : kFusedIRMinFloatsNoProjection)) return false;
+  if (precision() == Precision::BF16 &&
+      (bf16_conv_worthwhile(x[1], mid, 1) || (cout > 0 && bf16_conv_worthwhile(mid, cout, 1))))
+    return false;  // that 1x1 conv runs in bf16 unfused
+  return true;
+}
+
+// The fused block (see the header). `out` preallocated: [1, Cmid, OH, OW]
+// without w_project, [1, Cout, OH, OW] with it; `residual` (projection only)
+// has out's shape and must not alias it. Throws esm::Error on bad shapes.
+inline void fused_inverted_residual(const Tensor& x, const Tensor& w_expand, const Tensor* b_expand,
+                                    const Tensor& w_dw, const Tensor* b_dw, const Tensor* w_project,
+                                    const Tensor* b_project, const Tensor* residual, Tensor& out,
+                                    const FusedIRParams& p) {
+  const char* op = "fused_inverted_residual";
+  require_f32(x, 4, op, "x");
+  require_f32(w_expand, 4, op, "w_expand");
+  require_f32(w_dw, 4, op, "w_dw");
+  ESM_REQUIRE(x.dim(0) == 1, ErrorCode::ShapeMismatch, op, ": batch must be 1, got x ", x.shape().str());
+  const int64_t cin = x.dim(1), H = x.dim(2), W = x.dim(3), mid = w_expand.dim(0);
+  ESM_REQUIRE(w_expand.shape() == Shape({mid, cin, 1, 1}), ErrorCode::ShapeMismatch, op, ": w_expand has shape ",
+              w_expand.shape().str(), ", expected [", mid, ", ", cin, ", 1, 1]");
+  ESM_REQUIRE(p.kernel >= 1 && p.kernel <= 7 && p.stride >= 1 && p.pad >= 0, ErrorCode::InvalidArgument, op,
+              ": depthwise kernel ", p.kernel, " stride ", p.stride, " pad ", p.pad, " unsupported (kernel 1..7)");
+  ESM_REQUIRE(w_dw.shape() == Shape({mid, 1, p.kernel, p.kernel}), ErrorCode::ShapeMismatch, op, ": w_dw has shape ",
+              w_dw.shape().str(), ", expected [", mid, ", 1, ", p.kernel, ", ", p.kernel, "]");
+  detail::conv_check_bias(b_expand, mid, op);
+  detail::conv_check_bias(b_dw, mid, op);
+  const int64_t OH = (H + 2 * p.pad - p.kernel) / p.stride + 1, OW = (W + 2 * p.pad - p.kernel) / p.stride + 1;
+  ESM_REQUIRE(H + 2 * p.pad >= p.kernel && W + 2 * p.pad >= p.kernel, ErrorCode::ShapeMismatch, op, ": input ",
+              x.shape().str(), " is smaller than the depthwise kernel ", p.kernel, " with padding ", p.pad);
+  int64_t cout = mid;
+  if (w_project) {
+    require_f32(*w_project, 4, op, "w_project");
+    cout = w_project->dim(0);
+    ESM_REQUIRE(w_project->shape() == Shape({cout, mid, 1, 1}), ErrorCode::ShapeMismatch, op,
+                ": w_project has shape ", w_project->shape().str(), ", expected [", cout, ", ", mid, ", 1, 1]");
+    detail::conv_check_bias(b_project, cout, op);
+  } else {
+    ESM_REQUIRE(!residual && !b_project, ErrorCode::InvalidArgument, op,
+                ": a residual or projection bias needs w_project");
+  }
+  const Shape oshape{1, cout, OH, OW};
+  require_out(out, oshape, op);
+  if (residual) {
+    require_out(*residual, oshape, op);
+    ESM_REQUIRE(residual->data<float>() != out.data<float>(), ErrorCode::InvalidArgument, op,
+                ": residual must not alias out");
+  }
+  const ConvTraceFn trace = detail::dispatch_state().trace.load();
+  std::chrono::steady_clock::time_point t0;
+  if (trace) t0 = std::chrono::steady_clock::now();
+  simd::PwDwGeom g;
+  g.cin = cin, g.mid = mid, g.H = H, g.W = W;
+  g.k = p.kernel, g.stride = p.stride, g.pad = p.pad;
+  g.OH = OH, g.OW = OW;
+  simd::PwProjection pj;
+  if (w_project) {
+    pj.w = w_project->data<float>();
+    pj.bias = b_project ? b_project->data<float>() : nullptr;
+    pj.act = p.act_project;
+    pj.cout = cout;
+    pj.residual = residual ? residual->data<float>() : nullptr;
+    pj.z = out.data<float>();
+  }
+  simd::pw_dw_fused(x.data<float>(), w_expand.data<float>(), b_expand ? b_expand->data<float>() : nullptr,
+                    p.act_expand, w_dw.data<float>(), b_dw ? b_dw->data<float>() : nullptr, p.act_dw,
+                    w_project ? nullptr : out.data<float>(), g, w_project ? &pj : nullptr);
+  detail::thread_last_paths()[int(ConvOp::Conv2d)] = ConvPath::FusedPwDw;
+  detail::dispatch_state().counts[int(ConvOp::Conv2d)][int(ConvPath::FusedPwDw)].fetch_add(1,
+                                                                                          std::memory_order_relaxed);
+  if (trace) {  // one call: the expansion's x and weight, the block's output, all three convs' MACs
+    ConvCallInfo info;
+    info.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    info.op = ConvOp::Conv2d;
+    info.path = ConvPath::FusedPwDw;
+    info.x = x.shape();
+    info.w = w_expand.shape();
+    info.y = oshape;
+    info.stride[1] = info.stride[2] = int(p.stride);
+    info.pad[1] = info.pad[2] = int(p.pad);
+    info.act = w_project ? p.act_project : p.act_dw;
+    info.has_bias = b_expand != nullptr;
+    info.macs = mid * H * W * cin + mid * OH * OW * p.kernel * p.kernel + (w_project ? cout * OH * OW * mid : 0);
+    trace(detail::dispatch_state().trace_user.load(), info);
+  }
+}
+
+}  // namespace ops
+}  // namespace esm

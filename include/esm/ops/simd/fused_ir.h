@@ -1,0 +1,196 @@
+// esm fast path: an inverted-residual block's expansion 1x1 conv and its
+// depthwise conv (optionally also its projection 1x1 conv and residual add),
+// fused over bands of output rows.
+//
+//   h = act_a(pw_a(x))            x: [1, Cin, H, W]  -> h: [1, Cmid, H, W]
+//   y = act_b(dw(h))                                 -> y: [1, Cmid, OH, OW]
+//   z = act_c(pw_c(y)) (+ r)      (optional)         -> z: [1, Cout, OH, OW]
+//
+// Unfused, h (S's block1.0: 96 x 192 x 624 floats, 46 MB) is written to
+// memory and read back, and so is y: on the 2-core machines of
+// bench/RESULTS.md these passes, not the arithmetic, bound the
+// high-resolution blocks. Here each thread owns a contiguous run of output
+// rows and walks it in bands of B rows: the expanded rows a band needs are
+// computed (the GEMM engine of gemm.h, on the rows of x in place) into a
+// small per-thread buffer (rows the previous band already made are moved to
+// its front, not recomputed), the depthwise conv reads them from there, and
+// with a projection its output band goes straight into the second GEMM.
+// Only the band buffers (a few hundred KB per thread) are touched between
+// the reads of x and the writes of y / z.
+//
+// Same arithmetic per element as the unfused fast paths (conv_pointwise,
+// conv_depthwise2d, add_inplace): every output is the same sequence of float
+// operations, so results are bit-identical to them (tests/test_fused_ir.cpp).
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/simd/fused_ir.h directly"
+#endif
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+
+namespace esm {
+namespace ops {
+namespace simd {
+
+// Geometry of the fused pair (depthwise: square kernel, dilation 1).
+struct PwDwGeom {
+  int64_t cin = 0, mid = 0;  // x channels, expanded channels
+  int64_t H = 0, W = 0;      // x (and h) spatial size
+  int64_t k = 3, stride = 1, pad = 1;
+  int64_t OH = 0, OW = 0;  // depthwise output size
+};
+
+// The optional third conv: z = act(pw(y) + bias) (+ residual), y the depthwise output.
+struct PwProjection {
+  const float* w = nullptr;     // [cout, mid, 1, 1]
+  const float* bias = nullptr;  // [cout] or null
+  Activation act = Activation::None;
+  int64_t cout = 0;
+  const float* residual = nullptr;  // [1, cout, OH, OW] added after act, or null
+  float* z = nullptr;               // [1, cout, OH, OW]
+};
+
+// A band holds at most this many floats of expanded rows (2 MB, the L2 of
+// the machines in bench/RESULTS.md; measured against 0.4, 1, 1.5 and 4 MB
+// there: 0.4 MB loses to the unfused convs on narrow inputs, where each band
+// is a GEMM of a few tiles), and at least one output row.
+constexpr int64_t kFusedBandFloats = int64_t(512) << 10;
+
+namespace detail {
+
+inline Scratch& fused_packed_b() {  // the projection's packed weights
+  thread_local Scratch s;
+  return s;
+}
+
+// GEMM rows r0 .. r1 of act(A * X) for a flat run of positions: X rows at
+// koff_step apart (K of them) starting at X, `n` positions, written to Y
+// (channel stride ldy) at offset `yoff` per channel.
+inline void fused_gemm_run(const float* A, int64_t M, int64_t K, const float* X, int64_t x_len, int64_t koff_step,
+                           int64_t n, const float* bias, Activation act, float* Y, int64_t ldy, int64_t yoff) {
+  if (n <= 0) return;
+  GemmConv& c = GemmConv::workspace(3);  // this thread's, reused
+  c.N = 1, c.G = 1, c.cout_g = M;
+  c.X = X;
+  c.x_len = x_len;
+  c.x_block = 0, c.slice = 0, c.row = n;
+  c.Y = Y;
+  c.OD = 1, c.OH = 1, c.OW = ldy;  // ldy = OD*OH*OW: the channel stride of Y
+  c.bias = bias;
+  c.act = act;
+  GemmPhase& P = c.add_phase();
+  P.K = K;
+  P.koff.resize(static_cast<std::size_t>(K));
+  for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * koff_step;
+  P.A = A;
+  P.UD = 1, P.UH = 1, P.UW = n;
+  P.rw = yoff;
+  run_gemm_conv(c);
+}
+
+}  // namespace detail
+
+// y = act_b(dw(act_a(pw_a(x)))) and, with proj, z = act_c(pw_c(y)) (+ r);
+// y is then not written (may be null). Weights as PyTorch stores them:
+// wa [mid, cin, 1, 1], wb [mid, 1, k, k]. Shapes are the caller's to check
+// (ops/inverted_residual.h).
+inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activation acta, const float* wb,
+                        const float* bb, Activation actb, float* y, const PwDwGeom& g,
+                        const PwProjection* proj = nullptr, int64_t band_floats = kFusedBandFloats) {
+  const int64_t H = g.H, W = g.W, HW = H * W, s = g.stride, k = g.k, pad = g.pad;
+  const int64_t OH = g.OH, OW = g.OW, mid = g.mid;
+  if (OH <= 0 || OW <= 0 || mid <= 0) return;
+  // Band of B output rows: its expanded rows number (B - 1) * s + k.
+  const int64_t per_row = std::max<int64_t>(1, mid * W);
+  const int64_t B = std::max<int64_t>(1, std::min<int64_t>(OH, (band_floats / per_row - k) / s + 1));
+  const int64_t cap = (B - 1) * s + k;  // rows the expanded band buffer holds
+  // Weight panels, packed once by the calling thread.
+  const int64_t pa = packed_weights_size(mid, g.cin);
+  float* Aa = detail::scratch_weights().get(static_cast<std::size_t>(pa));
+  for (int64_t p = 0; p < ceil_div(mid, kMR); ++p)
+    pack_panel(Aa, mid, g.cin, p, [&](int64_t m, int64_t kk) { return wa[m * g.cin + kk]; });
+  float* Ac = nullptr;
+  if (proj) {
+    Ac = detail::fused_packed_b().get(static_cast<std::size_t>(packed_weights_size(proj->cout, mid)));
+    for (int64_t p = 0; p < ceil_div(proj->cout, kMR); ++p)
+      pack_panel(Ac, proj->cout, mid, p, [&](int64_t m, int64_t kk) { return proj->w[m * mid + kk]; });
+  }
+  // Depthwise phase-split layout of one band (see PhaseBuffer).
+  const int64_t Lc1_full = ceil_div(H + 2 * pad, s), Lc2 = ceil_div(W + 2 * pad, s);
+  const int64_t reach = (k - 1) / s + 1;
+  const int64_t plane_max = s * s * std::min(B + reach, Lc1_full) * Lc2;
+  const int64_t slack = 4 * kW + Lc2 + 64;
+  const int64_t ntap = k * k;
+  const int nt = num_threads();
+  const int64_t nseg = std::min<int64_t>(OH, nt > 1 ? 2 * int64_t(nt) : 1);
+  const double work = double(mid) * double(OH * OW) * double(g.cin + ntap + (proj ? proj->cout : 0));
+  (void)work;
+#if defined(_OPENMP)
+#pragma omp parallel if (nt > 1 && work >= kParallelMinMacs)
+#endif
+  {
+    thread_local Scratch t_h, t_p, t_d;
+    float* hb = t_h.get(static_cast<std::size_t>(mid * cap * W));
+    float* pb = t_p.get(static_cast<std::size_t>(plane_max + slack));
+    float* db = proj ? t_d.get(static_cast<std::size_t>(mid * B * OW)) : nullptr;
+    int64_t toff[64];
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1)
+#endif
+    for (int64_t sg = 0; sg < nseg; ++sg) {
+      const int64_t sa = OH * sg / nseg, sb = OH * (sg + 1) / nseg;
+      int64_t have_lo = 0, have_hi = 0;  // expanded rows [have_lo, have_hi) at hb rows 0 ..
+      for (int64_t o0 = sa; o0 < sb; o0 += B) {
+        const int64_t o1 = std::min(o0 + B, sb), n_out = o1 - o0;
+        const int64_t lo = std::max<int64_t>(0, o0 * s - pad), hi = std::min<int64_t>(H, (o1 - 1) * s - pad + k);
+        // Rows the previous band made: moved to the front of each channel.
+        int64_t new_lo = lo;
+        if (have_hi > have_lo && lo >= have_lo && lo < have_hi) {
+          const int64_t keep = std::min(hi, have_hi) - lo;
+          if (lo > have_lo)
+            for (int64_t c = 0; c < mid; ++c)
+              std::memmove(hb + c * cap * W, hb + (c * cap + (lo - have_lo)) * W,
+                           sizeof(float) * static_cast<std::size_t>(keep * W));
+          new_lo = lo + keep;
+        }
+        if (hi > new_lo)
+          detail::fused_gemm_run(Aa, mid, g.cin, x + new_lo * W, g.cin * HW - new_lo * W, HW, (hi - new_lo) * W, ba,
+                                 acta, hb, cap * W, (new_lo - lo) * W);
+        have_lo = lo, have_hi = std::max(hi, lo);
+        // Depthwise over the band: phase buffer rows for outputs [o0, o1).
+        PhaseBuffer b;
+        b.in[1] = hi - lo, b.in[2] = W;
+        b.padl[1] = pad + lo, b.padl[2] = pad;
+        b.s[1] = s, b.s[2] = s;
+        b.Lc[1] = std::min(n_out + reach, Lc1_full - o0), b.Lc[2] = Lc2;
+        b.org[1] = o0 * s;
+        for (int64_t i = 0; i < k; ++i)
+          for (int64_t j = 0; j < k; ++j)
+            toff[i * k + j] = (((i % s) * s + j % s) * b.Lc[1] + i / s) * Lc2 + j / s;
+        const int64_t plane = b.plane();
+        std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+        for (int64_t c = 0; c < mid; ++c) {
+          fill_phase_rows(hb + c * cap * W, b, pb, 0, b.rows_per_channel());
+          float* dst = proj ? db + c * n_out * OW : y + (c * OH + o0) * OW;
+          detail::DwChannel ch{pb, toff, wb + c * ntap, ntap, bb ? bb[c] : 0.0f, dst, n_out, OW, Lc2};
+          with_activation(actb, ch);
+        }
+        if (!proj) continue;
+        detail::fused_gemm_run(Ac, proj->cout, mid, db, mid * n_out * OW, n_out * OW, n_out * OW, proj->bias,
+                               proj->act, proj->z, OH * OW, o0 * OW);
+        if (proj->residual)
+          for (int64_t co = 0; co < proj->cout; ++co) {
+            float* zr = proj->z + co * OH * OW + o0 * OW;
+            const float* rr = proj->residual + co * OH * OW + o0 * OW;
+            for (int64_t i = 0; i < n_out * OW; ++i) zr[i] = zr[i] + rr[i];
+          }
+      }
+    }
+  }
+}
+
+}  // namespace simd
+}  // namespace ops
+}  // namespace esm

@@ -1,0 +1,234 @@
+// The fused inverted-residual path (esm/ops/inverted_residual.h,
+// esm/ops/simd/fused_ir.h) against the separate convs it replaces:
+//   * bit-identical to the unfused fast paths (pointwise GEMM, depthwise,
+//     add_inplace), which are themselves tested against the reference in
+//     test_ops_fast.cpp: over strides 1/2, kernels 3/5/7, odd widths, tiny
+//     heights, tiny band buffers (one output row per band, so that rows are
+//     carried from band to band), with and without projection and residual,
+//     on 1 and 2 threads;
+//   * within the fast-path tolerance of the scalar reference path;
+//   * the dispatcher's rules (when it fuses, path reporting), bad shapes.
+#include "support/golden.h"
+
+#include <cstring>
+#include <string>
+#include <vector>
+
+using esm::Activation;
+using esm::Shape;
+using esm::Tensor;
+namespace ops = esm::ops;
+namespace simd = esm::ops::simd;
+
+namespace {
+
+Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
+  Tensor t = Tensor::zeros(s);
+  float* p = t.data<float>();
+  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 777;
+  for (int64_t i = 0; i < t.numel(); ++i) {
+    z ^= z << 13;
+    z ^= z >> 7;
+    z ^= z << 17;
+    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
+  }
+  return t;
+}
+
+struct IRCase {
+  int64_t cin, mid, cout, H, W, k, s;
+  bool project, residual;
+  Activation act;
+  int64_t band_floats;  // simd::pw_dw_fused's band budget (small: many bands)
+};
+
+struct IRData {
+  Tensor x, wa, ba, wb, bb, wc, bc;
+};
+
+IRData make_data(const IRCase& c, uint64_t seed) {
+  IRData d;
+  d.x = random_tensor(Shape{1, c.cin, c.H, c.W}, seed);
+  d.wa = random_tensor(Shape{c.mid, c.cin, 1, 1}, seed + 1, 1.0f / float(c.cin));
+  d.ba = random_tensor(Shape{c.mid}, seed + 2, 0.5f);
+  d.wb = random_tensor(Shape{c.mid, 1, c.k, c.k}, seed + 3, 1.0f / float(c.k * c.k));
+  d.bb = random_tensor(Shape{c.mid}, seed + 4, 0.5f);
+  d.wc = random_tensor(Shape{c.cout, c.mid, 1, 1}, seed + 5, 1.0f / float(c.mid));
+  d.bc = random_tensor(Shape{c.cout}, seed + 6, 0.5f);
+  return d;
+}
+
+// The separate convs under `policy` (fast paths or the reference).
+Tensor unfused(const IRCase& c, const IRData& d, ops::PathPolicy policy) {
+  ops::ScopedPathPolicy sp(policy);
+  ops::Conv2dParams pa;
+  pa.act = c.act;
+  Tensor h = Tensor::zeros(ops::conv2d_output_shape(d.x.shape(), d.wa.shape(), pa));
+  ops::conv2d(d.x, d.wa, &d.ba, h, pa);
+  ops::Conv2dParams pb;
+  pb.stride_h = pb.stride_w = int(c.s);
+  pb.pad_h = pb.pad_w = int(c.k / 2);
+  pb.groups = int(c.mid);
+  pb.act = c.act;
+  Tensor y = Tensor::zeros(ops::conv2d_output_shape(h.shape(), d.wb.shape(), pb));
+  ops::conv2d(h, d.wb, &d.bb, y, pb);
+  if (!c.project) return y;
+  ops::Conv2dParams pc;
+  Tensor z = Tensor::zeros(ops::conv2d_output_shape(y.shape(), d.wc.shape(), pc));
+  ops::conv2d(y, d.wc, &d.bc, z, pc);
+  if (c.residual) ops::add_inplace(z, d.x);
+  return z;
+}
+
+Tensor fused(const IRCase& c, const IRData& d) {
+  const int64_t OH = (c.H + 2 * (c.k / 2) - c.k) / c.s + 1, OW = (c.W + 2 * (c.k / 2) - c.k) / c.s + 1;
+  Tensor out = Tensor::zeros(Shape{1, c.project ? c.cout : c.mid, OH, OW});
+  float* po = out.data<float>();
+  for (int64_t i = 0; i < out.numel(); ++i) po[i] = 12345.0f;  // every element must be written
+  simd::PwDwGeom g;
+  g.cin = c.cin, g.mid = c.mid, g.H = c.H, g.W = c.W, g.k = c.k, g.stride = c.s, g.pad = c.k / 2, g.OH = OH, g.OW = OW;
+  simd::PwProjection pj;
+  pj.w = d.wc.data<float>();
+  pj.bias = d.bc.data<float>();
+  pj.cout = c.cout;
+  pj.residual = c.residual ? d.x.data<float>() : nullptr;
+  pj.z = out.data<float>();
+  simd::pw_dw_fused(d.x.data<float>(), d.wa.data<float>(), d.ba.data<float>(), c.act, d.wb.data<float>(),
+                    d.bb.data<float>(), c.act, c.project ? nullptr : out.data<float>(), g, c.project ? &pj : nullptr,
+                    c.band_floats);
+  return out;
+}
+
+std::string name_of(const IRCase& c) {
+  return "cin " + std::to_string(c.cin) + " mid " + std::to_string(c.mid) + " cout " + std::to_string(c.cout) + " " +
+         std::to_string(c.H) + "x" + std::to_string(c.W) + " k" + std::to_string(c.k) + " s" + std::to_string(c.s) +
+         (c.project ? " proj" : "") + (c.residual ? "+res" : "") + " band " + std::to_string(c.band_floats);
+}
+
+std::vector<IRCase> cases() {
+  const Activation r6 = Activation::ReLU6, si = Activation::SiLU;
+  return {
+      // S's block1.0 / 1.1 shapes, scaled down; one output row per band.
+      {16, 96, 24, 24, 78, 3, 2, true, false, r6, 1},
+      {24, 144, 24, 24, 78, 3, 1, true, true, r6, 1},
+      {24, 144, 24, 24, 78, 3, 1, true, true, r6, 144 * 78 * 6},  // several rows per band
+      // EfficientNet kernels 5 (stride 1, 2) and SE blocks (no projection).
+      {24, 144, 48, 20, 37, 5, 2, false, false, si, 1},
+      {48, 288, 48, 13, 29, 5, 1, false, false, si, 288 * 29 * 7},
+      {8, 16, 8, 11, 17, 7, 1, true, true, si, 1},
+      // widths that are not a multiple of the vector width, tiny heights
+      {5, 12, 7, 1, 33, 3, 1, true, false, r6, 1},
+      {5, 12, 7, 2, 9, 3, 2, true, false, r6, 1},
+      {3, 10, 3, 3, 1, 3, 1, true, true, r6, 1},
+      {7, 20, 9, 17, 50, 3, 2, true, false, Activation::None, 1},
+      // the default band budget (one band per thread segment on small inputs)
+      {16, 96, 24, 40, 130, 3, 2, true, false, r6, simd::kFusedBandFloats},
+      {32, 192, 32, 30, 100, 3, 1, true, true, r6, simd::kFusedBandFloats},
+  };
+}
+
+bool bit_equal(const Tensor& a, const Tensor& b) {
+  return a.shape() == b.shape() &&
+         std::memcmp(a.data<float>(), b.data<float>(), sizeof(float) * static_cast<std::size_t>(a.numel())) == 0;
+}
+
+}  // namespace
+
+TEST_CASE("fused IR block: bit-identical to the separate fast paths, close to the reference") {
+  uint64_t seed = 100;
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    for (const IRCase& c : cases()) {
+      CAPTURE(threads);
+      const std::string what = name_of(c);
+      CAPTURE(what);
+      const IRData d = make_data(c, seed += 10);
+      const Tensor f = fused(c, d);
+      const Tensor u = unfused(c, d, ops::PathPolicy::ForceFast);
+      CHECK(bit_equal(f, u));
+      const Tensor r = unfused(c, d, ops::PathPolicy::ForceReference);
+      ESM_CHECK_CLOSE(f, r, 1e-5, 1e-5, what);
+    }
+  }
+  esm::set_num_threads(2);
+}
+
+TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
+  const IRCase c{16, 96, 24, 160, 192, 3, 2, true, false, Activation::ReLU6, simd::kFusedBandFloats};
+  const IRData d = make_data(c, 7);
+  // 96 x 160 x 192 floats expanded: above kFusedIRMinFloats
+  CHECK(ops::inverted_residual_fusable(d.x.shape(), c.mid, c.cout));
+  CHECK_FALSE(ops::inverted_residual_fusable(Shape{1, 16, 8, 8}, 96, 24));  // small: stays unfused
+  CHECK_FALSE(ops::inverted_residual_fusable(Shape{2, 16, 160, 192}, 96, 24));  // batch 2
+  CHECK_FALSE(ops::inverted_residual_fusable(d.x.shape(), c.mid, 0));  // no projection: only from 4 Mi floats
+  {
+    ops::ScopedFusion off(false);
+    CHECK_FALSE(ops::inverted_residual_fusable(d.x.shape(), c.mid, c.cout));
+  }
+  {
+    ops::ScopedPathPolicy ref(ops::PathPolicy::ForceReference);
+    CHECK_FALSE(ops::inverted_residual_fusable(d.x.shape(), c.mid, c.cout));
+  }
+  ops::FusedIRParams p;
+  p.act_expand = p.act_dw = Activation::ReLU6;
+  p.kernel = 3, p.stride = 2, p.pad = 1;
+  Tensor out = Tensor::zeros(Shape{1, 24, 80, 96});
+  ops::fused_inverted_residual(d.x, d.wa, &d.ba, d.wb, &d.bb, &d.wc, &d.bc, nullptr, out, p);
+  CHECK(ops::last_conv_path(ops::ConvOp::Conv2d) == ops::ConvPath::FusedPwDw);
+  CHECK(std::string(ops::conv_path_name(ops::ConvPath::FusedPwDw)) == "fused-pw-dw");
+  CHECK(bit_equal(out, unfused(c, d, ops::PathPolicy::ForceFast)));
+  // bad shapes: clear errors, nothing written past out
+  Tensor wrong_out = Tensor::zeros(Shape{1, 24, 80, 95});
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(d.x, d.wa, &d.ba, d.wb, &d.bb, &d.wc, &d.bc, nullptr, wrong_out, p),
+                       doctest::Contains("output has shape"), esm::Error);
+  const Tensor wrong_dw = Tensor::zeros(Shape{96, 1, 5, 5});
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(d.x, d.wa, &d.ba, wrong_dw, &d.bb, &d.wc, &d.bc, nullptr, out, p),
+                       doctest::Contains("w_dw has shape"), esm::Error);
+  const Tensor wrong_pw = Tensor::zeros(Shape{96, 15, 1, 1});
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(d.x, wrong_pw, &d.ba, d.wb, &d.bb, &d.wc, &d.bc, nullptr, out, p),
+                       doctest::Contains("w_expand has shape"), esm::Error);
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(d.x, d.wa, &d.ba, d.wb, &d.bb, &d.wc, &d.bc, &out, out, p),
+                       doctest::Contains("residual"), esm::Error);
+  Tensor y = Tensor::zeros(Shape{1, 96, 80, 96});
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(d.x, d.wa, &d.ba, d.wb, &d.bb, nullptr, &d.bc, nullptr, y, p),
+                       doctest::Contains("needs w_project"), esm::Error);
+  const Tensor x2 = Tensor::zeros(Shape{2, 16, 160, 192});
+  CHECK_THROWS_WITH_AS(ops::fused_inverted_residual(x2, d.wa, &d.ba, d.wb, &d.bb, &d.wc, &d.bc, nullptr, out, p),
+                       doctest::Contains("batch must be 1"), esm::Error);
+}
+
+namespace {
+
+esm::Image stripes(int w, int h, int shift) {
+  esm::Image im;
+  im.width = w, im.height = h, im.channels = 3;
+  for (int y = 0; y < h; ++y)
+    for (int x = 0; x < w; ++x)
+      for (int c = 0; c < 3; ++c) im.pixels.push_back(static_cast<uint8_t>(((x + shift) * 5 + y * 11 + c * 70) % 256));
+  return im;
+}
+
+}  // namespace
+
+// At 704 x 256 every variant has fused blocks: S's (MobileNetV2, projection
+// fused) at 1/2 resolution, M/L's (EfficientNet-B2, SE blocks:
+// expansion + depthwise fused) at 1/2. The model's output must not change.
+TEST_CASE("fused IR block: all six variants give the unfused disparity bit for bit") {
+  const esm::Image l = stripes(704, 256, 0), r = stripes(704, 256, 9);
+  for (const char* name : {"S-gwc", "S-nc", "M-gwc", "M-nc", "L-gwc", "L-nc"}) {
+    CAPTURE(name);
+    esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
+    ops::reset_conv_path_counts();
+    const esm::Disparity fused_d = m.infer(l, r);
+    CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) > 0);
+    esm::Disparity plain_d;
+    {
+      ops::ScopedFusion off(false);
+      ops::reset_conv_path_counts();
+      plain_d = m.infer(l, r);
+      CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) == 0);
+    }
+    REQUIRE(fused_d.values.size() == plain_d.values.size());
+    CHECK(fused_d.values == plain_d.values);
+  }
+}
