@@ -9,6 +9,7 @@
 //   * within the fast-path tolerance of the scalar reference path;
 //   * the dispatcher's rules (when it fuses, path reporting), bad shapes.
 #include "support/golden.h"
+#include "support/random.h"
 
 #include <cstring>
 #include <string>
@@ -23,16 +24,7 @@ namespace simd = esm::ops::simd;
 namespace {
 
 Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
-  Tensor t = Tensor::zeros(s);
-  float* p = t.data<float>();
-  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 777;
-  for (int64_t i = 0; i < t.numel(); ++i) {
-    z ^= z << 13;
-    z ^= z >> 7;
-    z ^= z << 17;
-    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
-  }
-  return t;
+  return esm_test::random_tensor(s, seed, scale, 777);
 }
 
 struct IRCase {

@@ -152,6 +152,25 @@ TEST_CASE("memory: every variant runs allocation-free after the first run") {
   }
 }
 
+// The bf16 path (AMX or AVX512-BF16 kernels) too: its per-call buffers
+// (input copies, tap offsets, packed weights made on the first run) are kept.
+// At 192 x 128 the fused blocks run as well.
+TEST_CASE("memory: bf16 and fused paths run allocation-free after the first run") {
+  const esm::Image l = pattern_image(192, 128, 0), r = pattern_image(192, 128, 3);
+  const bool bf16 = esm::ops::simd::best_bf16_kernel() != esm::ops::simd::Bf16Kernel::None;
+  if (!bf16) MESSAGE("no AMX / AVX512-BF16 on this machine: the bf16 case runs as fp32");
+  for (const char* name : {"S-gwc", "M-gwc", "L-nc"}) {
+    CAPTURE(name);
+    esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
+    m.set_precision(bf16 ? esm::ops::Precision::BF16 : esm::ops::Precision::FP32);
+    esm::Disparity d;
+    m.infer(l, r, d);
+    const std::vector<float> first = d.values;
+    CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
+    CHECK(d.values == first);
+  }
+}
+
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {
   const esm::Tensor left = pattern_tensor({1, 3, 128, 192}, 1), right = pattern_tensor({1, 3, 128, 192}, 2);
   for (const esm_test::Variant6& v : esm_test::kVariants) {

@@ -22,6 +22,7 @@
 // reference policy wins over BF16, results do not depend on the thread count
 // or on chunking, bf16 rounding itself, and the model level (Model::set_precision).
 #include "support/golden.h"
+#include "support/random.h"
 
 #include <cmath>
 #include <cstring>
@@ -40,18 +41,7 @@ using simd::Bf16Kernel;
 
 namespace {
 
-Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
-  Tensor t = Tensor::zeros(s);
-  float* p = t.data<float>();
-  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 12345;
-  for (int64_t i = 0; i < t.numel(); ++i) {
-    z ^= z << 13;
-    z ^= z >> 7;
-    z ^= z << 17;
-    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
-  }
-  return t;
-}
+using esm_test::random_tensor;
 
 Tensor bf16_rounded(const Tensor& t) {
   Tensor r = t.clone();

@@ -15,6 +15,7 @@
 // A wrong tap, padding, stride phase, group or epilogue moves values by 1e-2
 // or more.
 #include "support/golden.h"
+#include "support/random.h"
 
 #include <cmath>
 #include <cstring>
@@ -33,19 +34,7 @@ namespace {
 
 constexpr double kFastRtol = 1e-5, kFastAtol = 1e-5;
 
-// Deterministic uniform values in [-scale, scale).
-Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
-  Tensor t = Tensor::zeros(s);
-  float* p = t.data<float>();
-  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 12345;
-  for (int64_t i = 0; i < t.numel(); ++i) {
-    z ^= z << 13;
-    z ^= z >> 7;
-    z ^= z << 17;
-    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
-  }
-  return t;
-}
+using esm_test::random_tensor;  // deterministic uniform values in [-scale, scale)
 
 const Activation kActs[] = {Activation::None, Activation::ReLU, Activation::ReLU6,
                             Activation::GELU, Activation::SiLU, Activation::Sigmoid};

@@ -18,6 +18,7 @@
 // zero-initialised): any op that leaves part of an uninitialised output
 // unwritten would put NaN (or a different value) into the result.
 #include "support/model_golden.h"
+#include "support/random.h"
 
 #include <cmath>
 #include <cstdlib>
@@ -33,18 +34,7 @@ namespace {
 // process: set it before main.
 const bool kPoisonSet = setenv("ESM_ARENA_POISON", "1", 1) == 0;
 
-Tensor random_tensor(const Shape& s, uint64_t seed, float scale = 1.0f) {
-  Tensor t = Tensor::zeros(s);
-  float* p = t.data<float>();
-  uint64_t z = seed * 0x9E3779B97F4A7C15ull + 12345;
-  for (int64_t i = 0; i < t.numel(); ++i) {
-    z ^= z << 13;
-    z ^= z >> 7;
-    z ^= z << 17;
-    p[i] = scale * (static_cast<float>(static_cast<int64_t>(z >> 40) - (int64_t(1) << 23)) / float(1 << 23));
-  }
-  return t;
-}
+using esm_test::random_tensor;
 
 // Small and large (parallel) sizes, odd lengths (vector tails).
 const Shape kShapes[] = {Shape{1, 3, 5, 7}, Shape{1, 24, 96, 312}, Shape{2, 3, 4, 5, 6}, Shape{17}};

@@ -418,44 +418,23 @@ inline void conv_forward_bf16(const float* x, const Bf16Weights& W, const float*
   // (half-height B tiles: no all-zero channel pairs to copy and read).
   const int kp = g.cin <= 16 ? 8 : 16;
   const int64_t cin = g.cin, cout = g.cout, taps = W.taps, CB = W.CB, CP = CB * kp;
-  const int cd = g.out[0] > 1 ? 0 : 1;
-  const int64_t reach = ((g.k[cd] - 1) * g.dil[cd]) / g.stride[cd] + 1;
-  int64_t per_row = g.n * CP * g.stride[0] * g.stride[1] * g.stride[2];
-  for (int d = 0; d < 3; ++d)
-    if (d != cd) per_row *= ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-  const int64_t rows_total = g.out[cd];
-  int64_t chunk = std::max<int64_t>(1, max_buffer_floats / std::max<int64_t>(1, per_row) - reach);
-  chunk = std::min(chunk, rows_total);
-  chunk = ceil_div(rows_total, ceil_div(rows_total, chunk));
+  const PhaseChunks pc = plan_phase_chunks(g, g.n * CP, max_buffer_floats);
+  const int cd = pc.cd;
+  const int64_t rows_total = pc.rows_total, chunk = pc.chunk;
   const int64_t in_plane = g.in[0] * g.in[1] * g.in[2];
   const int64_t OD = g.out[0], OH = g.out[1], OW = g.out[2], ldy = OD * OH * OW;
   const int64_t COB2 = ceil_div(W.COB, 2);  // 32-channel output superblocks
   const int nt = num_threads();
   for (int64_t o0 = 0; o0 < rows_total; o0 += chunk) {
     const int64_t n_out = std::min(chunk, rows_total - o0);
-    PhaseBuffer b;
-    for (int d = 0; d < 3; ++d) {
-      b.in[d] = g.in[d];
-      b.padl[d] = g.pad[d];
-      b.s[d] = g.stride[d];
-      b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-    }
-    if (chunk < rows_total) {
-      b.org[cd] = o0 * g.stride[cd];
-      b.Lc[cd] = std::min(n_out + reach, b.Lc[cd] - o0);
-    }
+    const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
     const int64_t plane = b.plane();
     const int64_t planeB = (plane + 32 + 15) / 16 * 16;
-    std::vector<int64_t> tapoff(static_cast<std::size_t>(taps));
-    for (int64_t a = 0; a < g.k[0]; ++a)
-      for (int64_t i = 0; i < g.k[1]; ++i)
-        for (int64_t j = 0; j < g.k[2]; ++j) {
-          const int64_t ta = a * g.dil[0], ti = i * g.dil[1], tj = j * g.dil[2];
-          const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
-          const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
-          tapoff[static_cast<std::size_t>((a * g.k[1] + i) * g.k[2] + j)] =
-              (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] + oi * b.Lc[2] + oj;
-        }
+    // This thread's tap offsets, kept between calls (no allocation in steady state).
+    thread_local std::vector<int64_t> tl_tapoff;
+    std::vector<int64_t>& tapoff = tl_tapoff;
+    tapoff.resize(static_cast<std::size_t>(taps));
+    phase_tap_offsets(g.k, g.dil, b, tapoff.data());
     uint32_t* buf = reinterpret_cast<uint32_t*>(
         detail::scratch_bf16_input().get(static_cast<std::size_t>(g.n * CP * planeB)));
     // Output grid of this chunk.

@@ -209,6 +209,69 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
 // scratch memory (kept per thread) stays small next to the activations.
 constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 
+// How a forward conv's phase-split input copy is chunked: along depth for
+// 3-d convs (cd = 0), along rows for 2-d ones (cd = 1), in equal chunks of
+// `chunk` output slices/rows so that a chunk's copy of `planes` channels
+// stays under max_buffer_floats.
+struct PhaseChunks {
+  int cd = 1;
+  int64_t reach = 1;       // phase rows beyond a chunk's outputs
+  int64_t rows_total = 0;  // outputs along cd
+  int64_t chunk = 0;
+};
+inline PhaseChunks plan_phase_chunks(const ::esm::ops::detail::ConvGeom& g, int64_t planes,
+                                     int64_t max_buffer_floats) {
+  PhaseChunks pc;
+  pc.cd = g.out[0] > 1 ? 0 : 1;
+  const int cd = pc.cd;
+  pc.reach = ((g.k[cd] - 1) * g.dil[cd]) / g.stride[cd] + 1;
+  int64_t per_row = planes * g.stride[0] * g.stride[1] * g.stride[2];  // floats per buffer row along cd
+  for (int d = 0; d < 3; ++d)
+    if (d != cd) per_row *= ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+  pc.rows_total = g.out[cd];
+  int64_t chunk = std::max<int64_t>(1, max_buffer_floats / std::max<int64_t>(1, per_row) - pc.reach);
+  chunk = std::min(chunk, pc.rows_total);
+  pc.chunk = ceil_div(pc.rows_total, ceil_div(pc.rows_total, chunk));  // equal chunks
+  return pc;
+}
+
+// The phase buffer of the whole input of a conv.
+inline PhaseBuffer whole_phase_buffer(const ::esm::ops::detail::ConvGeom& g) {
+  PhaseBuffer b;
+  for (int d = 0; d < 3; ++d) {
+    b.in[d] = g.in[d];
+    b.padl[d] = g.pad[d];
+    b.s[d] = g.stride[d];
+    b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
+  }
+  return b;
+}
+
+// The phase buffer of the chunk whose outputs along pc.cd are [o0, o0 + n_out).
+inline PhaseBuffer phase_buffer_for(const ::esm::ops::detail::ConvGeom& g, const PhaseChunks& pc, int64_t o0,
+                                    int64_t n_out) {
+  PhaseBuffer b = whole_phase_buffer(g);
+  if (pc.chunk < pc.rows_total) {
+    b.org[pc.cd] = o0 * g.stride[pc.cd];
+    b.Lc[pc.cd] = std::min(n_out + pc.reach, b.Lc[pc.cd] - o0);
+  }
+  return b;
+}
+
+// Offset of kernel tap (a, i, j) inside one channel of phase buffer b:
+// out[(a * k1 + i) * k2 + j], k and dil per dim (d, h, w).
+inline void phase_tap_offsets(const int64_t (&k)[3], const int64_t (&dil)[3], const PhaseBuffer& b, int64_t* out) {
+  for (int64_t a = 0; a < k[0]; ++a)
+    for (int64_t i = 0; i < k[1]; ++i)
+      for (int64_t j = 0; j < k[2]; ++j) {
+        const int64_t ta = a * dil[0], ti = i * dil[1], tj = j * dil[2];
+        const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
+        const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
+        out[(a * k[1] + i) * k[2] + j] =
+            (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] + oi * b.Lc[2] + oj;
+      }
+}
+
 // Any forward convolution, on the phase-split padded copy of x.
 inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
                               const ::esm::ops::detail::ConvGeom& g, Activation act,
@@ -216,32 +279,15 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = cin_g * KK;
   const int64_t planes = g.n * g.cin;
-  // Chunking: along depth for 3-d convs, along rows for 2-d ones.
-  const int cd = g.out[0] > 1 ? 0 : 1;
-  const int64_t reach = ((g.k[cd] - 1) * g.dil[cd]) / g.stride[cd] + 1;  // phase rows beyond the chunk's outputs
-  int64_t per_row = planes * g.stride[0] * g.stride[1] * g.stride[2];     // floats per buffer row along cd
-  for (int d = 0; d < 3; ++d)
-    if (d != cd) per_row *= ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-  const int64_t rows_total = g.out[cd];
-  int64_t chunk = std::max<int64_t>(1, max_buffer_floats / std::max<int64_t>(1, per_row) - reach);
-  chunk = std::min(chunk, rows_total);
-  chunk = ceil_div(rows_total, ceil_div(rows_total, chunk));  // equal chunks
+  const PhaseChunks pc = plan_phase_chunks(g, planes, max_buffer_floats);
+  const int cd = pc.cd;
+  const int64_t rows_total = pc.rows_total, chunk = pc.chunk;
 
   const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
   float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
   for (int64_t o0 = 0; o0 < rows_total; o0 += chunk) {
     const int64_t n_out = std::min(chunk, rows_total - o0);
-    PhaseBuffer b;
-    for (int d = 0; d < 3; ++d) {
-      b.in[d] = g.in[d];
-      b.padl[d] = g.pad[d];
-      b.s[d] = g.stride[d];
-      b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-    }
-    if (chunk < rows_total) {
-      b.org[cd] = o0 * g.stride[cd];
-      b.Lc[cd] = std::min(n_out + reach, b.Lc[cd] - o0);
-    }
+    const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
     const int64_t plane = b.plane();
     const int64_t slack = kNR + b.Lc[2] + 64;
     float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
@@ -260,18 +306,10 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     GemmPhase& ph = c.add_phase();
     ph.K = K;
     ph.koff.resize(static_cast<std::size_t>(K));
-    for (int64_t ci = 0; ci < cin_g; ++ci)
-      for (int64_t a = 0; a < g.k[0]; ++a)
-        for (int64_t i = 0; i < g.k[1]; ++i)
-          for (int64_t j = 0; j < g.k[2]; ++j) {
-            const int64_t ta = a * g.dil[0], ti = i * g.dil[1], tj = j * g.dil[2];
-            const int64_t pa = ta % b.s[0], pi = ti % b.s[1], pj = tj % b.s[2];
-            const int64_t oa = ta / b.s[0], oi = ti / b.s[1], oj = tj / b.s[2];
-            const int64_t k = ((ci * g.k[0] + a) * g.k[1] + i) * g.k[2] + j;
-            ph.koff[static_cast<std::size_t>(k)] = ci * plane +
-                                                   (((pa * b.s[1] + pi) * b.s[2] + pj) * b.Lc[0] + oa) * b.Lc[1] * b.Lc[2] +
-                                                   oi * b.Lc[2] + oj;
-          }
+    int64_t* koff = ph.koff.data();
+    phase_tap_offsets(g.k, g.dil, b, koff);  // channel 0; channel ci is ci * plane further
+    for (int64_t ci = 1; ci < cin_g; ++ci)
+      for (int64_t t = 0; t < KK; ++t) koff[ci * KK + t] = ci * plane + koff[t];
     ph.A = Ap;
     ph.a_group_stride = gstride;
     ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
@@ -493,26 +531,14 @@ struct DwChannel {
 // Depthwise 2-d convolution: groups == Cin == Cout, g.k[0] == 1.
 inline void conv_depthwise2d(const float* x, const float* w, const float* bias, float* y,
                              const ::esm::ops::detail::ConvGeom& g, Activation act) {
-  PhaseBuffer b;
-  for (int d = 0; d < 3; ++d) {
-    b.in[d] = g.in[d];
-    b.padl[d] = g.pad[d];
-    b.s[d] = g.stride[d];
-    b.Lc[d] = ceil_div(g.in[d] + 2 * g.pad[d], g.stride[d]);
-  }
+  const PhaseBuffer b = whole_phase_buffer(g);
   const int64_t plane = b.plane();
   const int64_t slack = 4 * kW + b.Lc[2] + 64;
-  const int64_t KH = g.k[1], KW = g.k[2], ntap = KH * KW;
+  const int64_t ntap = g.k[1] * g.k[2];
   thread_local std::vector<int64_t> tl_toff;  // kept between calls: no allocation in steady state
   std::vector<int64_t>& toff = tl_toff;
   toff.resize(static_cast<std::size_t>(ntap));
-  for (int64_t i = 0; i < KH; ++i)
-    for (int64_t j = 0; j < KW; ++j) {
-      const int64_t ti = i * g.dil[1], tj = j * g.dil[2];
-      const int64_t pi = ti % b.s[1], pj = tj % b.s[2];
-      toff[static_cast<std::size_t>(i * KW + j)] =
-          ((pi * b.s[2] + pj) * b.Lc[1] + ti / b.s[1]) * b.Lc[2] + tj / b.s[2];
-    }
+  phase_tap_offsets(g.k, g.dil, b, toff.data());
   const int64_t C = g.cin, planes = g.n * C;
   const int64_t OHW = g.out[1] * g.out[2];
   const double work = double(planes) * double(OHW) * double(ntap);

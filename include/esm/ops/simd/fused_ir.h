@@ -136,6 +136,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
     float* pb = t_p.get(static_cast<std::size_t>(plane_max + slack));
     float* db = proj ? t_d.get(static_cast<std::size_t>(mid * B * OW)) : nullptr;
     int64_t toff[64];
+    const int64_t ktaps[3] = {1, k, k}, kdil[3] = {1, 1, 1};
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1)
 #endif
@@ -166,9 +167,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         b.s[1] = s, b.s[2] = s;
         b.Lc[1] = std::min(n_out + reach, Lc1_full - o0), b.Lc[2] = Lc2;
         b.org[1] = o0 * s;
-        for (int64_t i = 0; i < k; ++i)
-          for (int64_t j = 0; j < k; ++j)
-            toff[i * k + j] = (((i % s) * s + j % s) * b.Lc[1] + i / s) * Lc2 + j / s;
+        phase_tap_offsets(ktaps, kdil, b, toff);
         const int64_t plane = b.plane();
         std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
         for (int64_t c = 0; c < mid; ++c) {
