@@ -498,6 +498,9 @@ int main(int argc, char** argv) {
   std::printf("%-38s %-4s %-16s %7s %9s %9s %9s %7s %7s %6s %9s %7s\n", "layer", "var", "path", "GFLOP", "med_us",
               "min_us", "max_us", "GF/s", "best", "%peak", "ref_us", "speedup");
   double sum_flop = 0, sum_t = 0, sum_tb = 0;
+  // The per-layer criterion: dense (groups 1, forward) convs with at
+  // least 32 input and output channels, best GFLOP/s against the FMA peak.
+  std::vector<std::pair<std::string, double>> dense32;
   for (const Layer& L : esmstereo_layers()) {
     if (!filter.empty() && L.name.find(filter) == std::string::npos) continue;
     Prepared P = prepare(L);
@@ -524,10 +527,27 @@ int main(int argc, char** argv) {
                 ops::conv_path_name(path), gflop, s.med * 1e6, s.mn * 1e6, s.mx * 1e6, gflop / s.med, gflop / s.mn,
                 100.0 * gflop / s.mn / peak, refbuf, spbuf);
     std::fflush(stdout);
+    if ((L.kind == Kind::C2 || L.kind == Kind::C3) && L.cin >= 32 && L.cout >= 32) dense32.emplace_back(L.name, gflop / s.mn);
   }
   const double peak_after = fma_peak_gflops(threads);
   std::printf("FMA peak re-measured after the table: %.1f GFLOP/s on %d thread(s)%s\n", peak_after, threads,
               peak_after > 1.1 * peak ? "  [higher: the machine was busier during the first measurement]" : "");
+  if (!dense32.empty()) {  // against the higher of the two peak measurements (the stricter test)
+    const double pk = std::max(peak, peak_after);
+    int ok = 0;
+    std::string below;
+    for (const auto& d : dense32) {
+      if (d.second >= 0.6 * pk) {
+        ++ok;
+      } else {
+        char b[160];
+        std::snprintf(b, sizeof b, "\n  %-38s %5.0f%%", d.first.c_str(), 100.0 * d.second / pk);
+        below += b;
+      }
+    }
+    std::printf("dense convs with >= 32 input and output channels: %d of %zu reach 60%% of the FMA peak (%.1f GFLOP/s)%s%s\n",
+                ok, dense32.size(), pk, below.empty() ? "" : "; below it:", below.c_str());
+  }
   if (sum_t > 0)
     std::printf("all listed layers: %.2f GFLOP, median sum %.1f ms (%.1f GFLOP/s), best sum %.1f ms (%.1f GFLOP/s, "
                 "%.0f%% of peak)\n",
