@@ -154,12 +154,11 @@ TEST_CASE("memory: every variant runs allocation-free after the first run") {
 
 // The bf16 path (AMX or AVX512-BF16 kernels) too: its per-call buffers
 // (input copies, tap offsets, packed weights made on the first run) are kept.
-// At 192 x 128 the fused blocks run as well.
-TEST_CASE("memory: bf16 and fused paths run allocation-free after the first run") {
-  const esm::Image l = pattern_image(192, 128, 0), r = pattern_image(192, 128, 3);
+TEST_CASE("memory: the bf16 path runs allocation-free after the first run") {
+  const esm::Image l = pattern_image(100, 70, 0), r = pattern_image(100, 70, 3);  // padded to 128 x 96
   const bool bf16 = esm::ops::simd::best_bf16_kernel() != esm::ops::simd::Bf16Kernel::None;
   if (!bf16) MESSAGE("no AMX / AVX512-BF16 on this machine: the bf16 case runs as fp32");
-  for (const char* name : {"S-gwc", "M-gwc", "L-nc"}) {
+  for (const char* name : {"S-gwc", "L-nc"}) {
     CAPTURE(name);
     esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
     m.set_precision(bf16 ? esm::ops::Precision::BF16 : esm::ops::Precision::FP32);
@@ -169,6 +168,27 @@ TEST_CASE("memory: bf16 and fused paths run allocation-free after the first run"
     CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
     CHECK(d.values == first);
   }
+}
+
+// The fused inverted-residual path (at model sizes only from 2 Mi expanded
+// floats; called directly here, with and without projection).
+TEST_CASE("memory: the fused block path runs allocation-free after the first call") {
+  const esm::Tensor x = pattern_tensor({1, 16, 40, 70}, 5);
+  const esm::Tensor wa = pattern_tensor({96, 16, 1, 1}, 6), ba = pattern_tensor({96}, 7);
+  const esm::Tensor wb = pattern_tensor({96, 1, 3, 3}, 8), bb = pattern_tensor({96}, 9);
+  const esm::Tensor wc = pattern_tensor({16, 96, 1, 1}, 10), bc = pattern_tensor({16}, 11);
+  esm::ops::FusedIRParams p;
+  p.act_expand = p.act_dw = esm::Activation::ReLU6;
+  esm::Tensor z = esm::Tensor::zeros({1, 16, 40, 70}), y = esm::Tensor::zeros({1, 96, 40, 70});
+  auto run = [&] {
+    esm::ops::fused_inverted_residual(x, wa, &ba, wb, &bb, &wc, &bc, &x, z, p);
+    esm::ops::fused_inverted_residual(x, wa, &ba, wb, &bb, nullptr, nullptr, nullptr, y, p);
+  };
+  run();
+  const esm::Tensor z1 = z.clone(), y1 = y.clone();
+  CHECK(allocations_of(run) == 0);
+  CHECK(bit_identical(z, z1));
+  CHECK(bit_identical(y, y1));
 }
 
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {
