@@ -5,7 +5,7 @@
 //     test_ops_fast.cpp: over strides 1/2, kernels 3/5/7, odd widths, tiny
 //     heights, tiny band buffers (one output row per band, so that rows are
 //     carried from band to band), with and without projection and residual,
-//     on 1 and 2 threads;
+//     on 1 and 2 threads, and for whole models (one per backbone size);
 //   * within the fast-path tolerance of the scalar reference path;
 //   * the dispatcher's rules (when it fuses, path reporting), bad shapes.
 #include "support/golden.h"
@@ -202,14 +202,20 @@ esm::Image stripes(int w, int h, int shift) {
 
 }  // namespace
 
-// At 704 x 256 every variant has fused blocks: S's (MobileNetV2, projection
-// fused) at 1/2 resolution, M/L's (EfficientNet-B2, SE blocks:
-// expansion + depthwise fused) at 1/2. The model's output must not change.
-TEST_CASE("fused IR block: all six variants give the unfused disparity bit for bit") {
-  const esm::Image l = stripes(704, 256, 0), r = stripes(704, 256, 9);
-  for (const char* name : {"S-gwc", "S-nc", "M-gwc", "M-nc", "L-gwc", "L-nc"}) {
-    CAPTURE(name);
-    esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
+// The fused blocks are in the backbones, which the gwc and nc variants of a
+// size share: S's MobileNetV2 (projection fused; at 352 x 256 its block1.0
+// expands to 2.2 Mi floats) and the EfficientNet-B2 of M and L (SE blocks:
+// expansion + depthwise fused, from 4 Mi floats: 704 x 256). Each model's
+// disparity must not change. (Sized for the ASan build of CI: ~4 min there.)
+TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
+  struct Run {
+    const char* name;
+    int w, h;
+  };
+  for (const Run& run : {Run{"S-gwc", 352, 256}, Run{"S-nc", 352, 256}, Run{"M-gwc", 704, 256}, Run{"L-nc", 704, 256}}) {
+    CAPTURE(run.name);
+    const esm::Image l = stripes(run.w, run.h, 0), r = stripes(run.w, run.h, 9);
+    esm::Model m = esm::Model::synthetic(esm::model_config_from_name(run.name), 2024);
     ops::reset_conv_path_counts();
     const esm::Disparity fused_d = m.infer(l, r);
     CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) > 0);
