@@ -124,7 +124,12 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
   const int64_t slack = 4 * kW + Lc2 + 64;
   const int64_t ntap = k * k;
   const int nt = num_threads();
-  const int64_t nseg = std::min<int64_t>(OH, nt > 1 ? 2 * int64_t(nt) : 1);
+  // One contiguous run of output rows per thread, statically assigned: a
+  // thread then meets the same band sizes on every call, so its reused
+  // buffers (band buffers, the GEMM's task list) never grow after the first
+  // call (with a dynamic schedule the thread that gets the larger run varies,
+  // and its buffers grew on a later call: test_memory).
+  const int64_t nseg = std::min<int64_t>(OH, int64_t(std::max(nt, 1)));
   const double work = double(mid) * double(OH * OW) * double(g.cin + ntap + (proj ? proj->cout : 0));
   (void)work;
 #if defined(_OPENMP)
@@ -138,7 +143,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
     int64_t toff[64];
     const int64_t ktaps[3] = {1, k, k}, kdil[3] = {1, 1, 1};
 #if defined(_OPENMP)
-#pragma omp for schedule(dynamic, 1)
+#pragma omp for schedule(static, 1)
 #endif
     for (int64_t sg = 0; sg < nseg; ++sg) {
       const int64_t sa = OH * sg / nseg, sb = OH * (sg + 1) / nseg;
