@@ -63,7 +63,12 @@ if(CMAKE_BUILD_TYPE STREQUAL "Release")
   target_compile_options(esm_build_flags INTERFACE -O3)
 endif()
 if(ESM_SANITIZE)
-  target_compile_options(esm_build_flags INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
+  # Every UBSan check stops the program, except shift-exponent, which is
+  # recoverable so that tests/sanitizers/ubsan.supp can name the one known
+  # stb_image 2.27 case; halt_on_error=1 (the tests' UBSAN_OPTIONS, below)
+  # still stops at any other shift-exponent report.
+  target_compile_options(esm_build_flags INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer
+                         -fno-sanitize-recover=all -fsanitize-recover=shift-exponent)
   target_link_options(esm_build_flags INTERFACE -fsanitize=address,undefined)
 endif()
 

@@ -9,7 +9,8 @@
 #                                     gives false reports), then runs it
 #
 # ASan runs with leak detection on; UBSan stops at the first report
-# (-fno-sanitize-recover=all, from ESM_SANITIZE in CMakeLists.txt).
+# (-fno-sanitize-recover=all and halt_on_error=1, from ESM_SANITIZE in
+# CMakeLists.txt), except the one stb_image case in tests/sanitizers/ubsan.supp.
 # ESM_ASAN_BUILD_DIR / ESM_TSAN_BUILD_DIR replace the build folders.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,7 +42,8 @@ asan() {
     -DESM_SANITIZE=ON -DESM_BUILD_BENCH=OFF -DESM_CUDA=OFF -DESM_INSTALL=OFF ${ESM_CMAKE_ARGS:-}
   cmake --build "$BUILD" -j "$JOBS"
   export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1:abort_on_error=0:strict_string_checks=1:detect_stack_use_after_return=1}
-  export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1}
+  # (each test also gets these from CTest, tests/CMakeLists.txt)
+  export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1:suppressions=$PWD/tests/sanitizers/ubsan.supp}
   ctest --test-dir "$BUILD" --output-on-failure -j "$JOBS"
   echo "sanitize: AddressSanitizer + UndefinedBehaviorSanitizer: all tests passed"
 }

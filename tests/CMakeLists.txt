@@ -17,6 +17,11 @@ foreach(src ${_esm_tests})
   target_link_libraries(${name} PRIVATE esm_test_main)
   add_test(NAME ${name} COMMAND ${name} WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
   set_tests_properties(${name} PROPERTIES TIMEOUT 1800)
+  if(ESM_SANITIZE)
+    # The tools the tests start inherit this too.
+    set_tests_properties(${name} PROPERTIES ENVIRONMENT
+      "UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1:suppressions=${CMAKE_CURRENT_SOURCE_DIR}/sanitizers/ubsan.supp")
+  endif()
 endforeach()
 
 # test_cli runs the tools as subprocesses (from ESM_BINARY_DIR): build them first.

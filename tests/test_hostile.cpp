@@ -394,15 +394,26 @@ TEST_CASE("hostile JPEG: bad markers are refused, flipped scan bytes never crash
   check_flips(good, 2, good.size(), 0, 0, &errors, &decoded);
   MESSAGE("JPEG flips: " << errors << " refused, " << decoded << " decoded");
   CHECK(errors > 0);
-  // truncated mid-scan: never a crash
-  for (size_t cut = sos; cut < good.size(); cut += 7) {
+  // truncated: refused. Once the scan header is complete, by esm's own check
+  // (stb would decode the rows it has and fill the rest, without an error);
+  // before that, stb refuses the file itself.
+  const size_t scan_data = sos + 2 + (size_t(good[sos + 2]) << 8 | good[sos + 3]);
+  int truncated = 0;
+  for (size_t cut = sos; cut < good.size(); ++cut) {
+    CAPTURE(cut);
     b.assign(good.begin(), good.begin() + long(cut));
-    try {
-      const Image t = load_mem(b);
-      CHECK(t.width == 16);
-    } catch (const esm::Error&) {
+    if (cut >= scan_data) {
+      CHECK_ERROR(load_mem(b), ErrorCode::Format,
+                  "JPEG 'mem.png' is truncated: no EOI marker after the scan at offset " + std::to_string(sos));
+      int w = 0, h = 0;
+      CHECK_ERROR(io::load_image16_from_memory(b.data(), b.size(), w, h, "j16"), ErrorCode::Format,
+                  "is truncated: no EOI marker");
+      ++truncated;
+    } else {
+      CHECK_THROWS_AS(load_mem(b), esm::Error);
     }
   }
+  CHECK(truncated > 100);
 }
 
 TEST_CASE("16-bit PNGs (grey, grey+alpha, RGB) are reduced to 8 bits") {
@@ -624,6 +635,67 @@ TEST_CASE("fuzz finding: JPEG scans that use Huffman tables no DHT defined") {
   CHECK_NOTHROW(load_mem(b));
 }
 
+// A grey baseline JPEG of 64x8 pixels (8 blocks) whose DC table holds one
+// 9-bit code (category 15) and whose AC table one 10-bit code (end of
+// block), followed by `zeros` bytes of scan data and EOI.
+Bytes short_scan_jpeg(size_t zeros) {
+  Bytes j = {0xff, 0xd8};
+  auto segment = [&](uint8_t marker, const Bytes& payload) {
+    j.push_back(0xff);
+    j.push_back(marker);
+    j.push_back(uint8_t((payload.size() + 2) >> 8));
+    j.push_back(uint8_t(payload.size() + 2));
+    j.insert(j.end(), payload.begin(), payload.end());
+  };
+  Bytes dqt(65, 1);
+  dqt[0] = 0;  // 8-bit table 0
+  segment(0xdb, dqt);
+  segment(0xc0, {8, 0, 8, 0, 64, 1, 1, 0x11, 0});  // 8-bit, 8 high, 64 wide, 1 component
+  Bytes dht(18, 0);
+  dht[0] = 0x00;  // DC table 0
+  dht[1 + 8] = 1;  // one code of 9 bits
+  dht[17] = 15;    // category 15
+  segment(0xc4, dht);
+  dht[0] = 0x10;  // AC table 0
+  dht[1 + 8] = 0;
+  dht[1 + 9] = 1;  // one code of 10 bits
+  dht[17] = 0x00;  // end of block
+  segment(0xc4, dht);
+  segment(0xda, {1, 1, 0x00, 0, 63, 0});
+  j.insert(j.end(), zeros, 0);
+  j.push_back(0xff);
+  j.push_back(0xd9);
+  return j;
+}
+
+TEST_CASE("fuzz finding: a JPEG scan that runs out of data before its last block") {
+  // Each block needs 9 + 15 + 10 = 34 bits; 19 bytes hold 4 of the 8. stb
+  // 2.27 meets EOI inside a 15-bit read with 7 bits left, its bit count goes
+  // to -8 and the next refill shifts a zero by 32 bits: undefined behaviour,
+  // harmless (0 on every target), the one report tests/sanitizers/ubsan.supp
+  // names (stb 2.28 reads zeros there). JPEG carries no length of its scan
+  // data, so esm cannot refuse this without decoding it: the missing blocks
+  // decode as stb fills them, a known limitation (docs/robustness.md). The
+  // point here: a consistent image, and under scripts/sanitize.sh no other
+  // report (also for the shorter and longer scans around it).
+  for (size_t zeros = 1; zeros <= 40; ++zeros) {
+    CAPTURE(zeros);
+    const Bytes j = short_scan_jpeg(zeros);
+    const Image img = load_mem(j);
+    CHECK(img.width == 64);
+    CHECK(img.height == 8);
+    CHECK(img.channels == 1);
+    CHECK(img.pixels.size() == size_t(64 * 8));
+  }
+  // the fuzzer's input is this file (after its mode byte)
+  const Bytes raw = slurp(std::string(ESM_SOURCE_DIR) + "/tests/fuzz/corpus/fuzz_image/regress_jpeg_scan_out_of_bits.bin");
+  CHECK(Bytes(raw.begin() + 1, raw.end()) == short_scan_jpeg(19));
+  // without its EOI, the same file is refused as truncated
+  Bytes cut = short_scan_jpeg(19);
+  cut.resize(cut.size() - 2);
+  CHECK_ERROR(load_mem(cut), ErrorCode::Format, "is truncated: no EOI marker after the scan at offset");
+}
+
 // Every input a fuzzer found (tests/fuzz/corpus/<target>/regress_*.bin, mode
 // byte first) goes through the same calls as its fuzz target: an esm::Error
 // or a consistent result, nothing else (under scripts/sanitize.sh: no report).
@@ -631,7 +703,8 @@ TEST_CASE("fuzz findings: the saved inputs replay cleanly") {
   const std::string dir = std::string(ESM_SOURCE_DIR) + "/tests/fuzz/corpus/fuzz_image/";
   int replayed = 0;
   for (const char* name : {"regress_jpeg_dht_codes.bin", "regress_pnm16_rgb_to_grey.bin",
-                           "regress_pnm_header_overflow.bin", "regress_jpeg_undefined_huffman.bin"}) {
+                           "regress_pnm_header_overflow.bin", "regress_jpeg_undefined_huffman.bin",
+                           "regress_jpeg_scan_out_of_bits.bin"}) {
     CAPTURE(name);
     const Bytes raw = slurp(dir + name);
     REQUIRE(raw.size() > 1);
@@ -653,7 +726,7 @@ TEST_CASE("fuzz findings: the saved inputs replay cleanly") {
     }
     ++replayed;
   }
-  CHECK(replayed == 4);
+  CHECK(replayed == 5);
 }
 
 TEST_CASE("fuzz finding: 16-bit PNM is refused (stb 2.27 byte-swaps it and mis-sizes its grey conversion)") {

@@ -10,8 +10,9 @@
 //   decode bytes already in memory (the file functions use them).
 //   Debian 12 ships stb_image 2.27; the checks in detail:: run before it
 //   and stand in front of the bugs fuzzing found there (tests/fuzz,
-//   docs/robustness.md): JPEG Huffman tables of more than 256 codes, PNM
-//   header numbers above 2^31-1, 16-bit PNM (refused: read byte-swapped).
+//   docs/robustness.md): JPEG Huffman tables of more than 256 codes or
+//   used undefined, truncated JPEG scans (no EOI), PNM header numbers above
+//   2^31-1, 16-bit PNM (refused: read byte-swapped).
 // - save_png (8-bit), save_png16 (16-bit grey, the KITTI disparity
 //   convention), write_pfm / read_pfm (single-channel float, little-endian,
 //   rows bottom to top). Every writer is atomic: a temporary file renamed
@@ -150,7 +151,12 @@ inline void check_png_crcs(const uint8_t* d, std::size_t n, const std::string& l
 // data after SOS scanned for markers, bytes between segments scanned for
 // 0xFF -- and refuse both before stb sees them. Every place where stb could
 // read a DHT or an SOS is visited (and a few where it would not).
-inline void check_jpeg_dht(const uint8_t* d, std::size_t n, const std::string& label) {
+// The same walk refuses a JPEG whose scans are not followed by an EOI
+// marker: a truncated file, which stb would decode without an error, the
+// missing rows grey (and 2.27 runs out of scan bits with a shift of a zero
+// by 32 or more bits there, undefined behaviour though harmless; 2.28 reads
+// zeros instead; docs/robustness.md).
+inline void check_jpeg_markers(const uint8_t* d, std::size_t n, const std::string& label) {
   std::size_t pos = 0;
   while (pos < n && d[pos] == 0xff) ++pos;
   if (pos == 0 || pos >= n || d[pos] != 0xd8) return;  // no SOI: not a JPEG for stb either
@@ -158,13 +164,14 @@ inline void check_jpeg_dht(const uint8_t* d, std::size_t n, const std::string& l
   auto byte = [&](std::size_t at) -> unsigned { return at < n ? d[at] : 0u; };  // stb reads 0 past the end
   bool defined[2][4] = {};  // [DC, AC][table id]: defined by a DHT so far
   bool progressive = false;
+  std::size_t last_scan = n;  // offset of the last SOS seen (n: none)
   while (pos < n) {
     if (d[pos] != 0xff) {
       ++pos;
       continue;
     }
     while (pos < n && d[pos] == 0xff) ++pos;
-    if (pos >= n) return;
+    if (pos >= n) break;
     const unsigned m = d[pos++];
     if (m == 0x00 || (m >= 0xd0 && m <= 0xd7)) continue;  // stuffed 0xFF, restart marker
     if (m == 0xd9) return;                                // EOI: stb stops here
@@ -203,9 +210,12 @@ inline void check_jpeg_dht(const uint8_t* d, std::size_t n, const std::string& l
         ESM_REQUIRE(!uses_ac || defined[1][ac], ErrorCode::Format, "JPEG '", label, "': the scan at offset ", seg - 2,
                     " uses AC Huffman table ", ac, ", which no DHT before it defines (corrupt file)");
       }
+      last_scan = seg - 2;
     }
     pos = seg + std::size_t(len);  // after SOS, the scan's data is scanned for markers like a gap
   }
+  ESM_REQUIRE(last_scan == n, ErrorCode::Format, "JPEG '", label, "' is truncated: no EOI marker after the scan at offset ",
+              last_scan);
 }
 
 // stb 2.27 accumulates the width, height and maxval of a PNM header in an
@@ -252,7 +262,7 @@ inline Image load_image_from_memory(const void* bytes, std::size_t size, const s
   const int len = detail::stb_len(bytes, size, label);
   const auto* data = static_cast<const stbi_uc*>(bytes);
   detail::check_png_crcs(data, size, label);
-  detail::check_jpeg_dht(data, size, label);
+  detail::check_jpeg_markers(data, size, label);
   detail::check_pnm_header(data, size, label);
   int w = 0, h = 0, comp = 0;
   if (!stbi_info_from_memory(data, len, &w, &h, &comp))
@@ -306,7 +316,7 @@ inline std::vector<uint16_t> load_image16_from_memory(const void* bytes, std::si
   const int len = detail::stb_len(bytes, size, label);
   const auto* data = static_cast<const stbi_uc*>(bytes);
   detail::check_png_crcs(data, size, label);
-  detail::check_jpeg_dht(data, size, label);
+  detail::check_jpeg_markers(data, size, label);
   detail::check_pnm_header(data, size, label);
   int w = 0, h = 0, comp = 0;
   if (!stbi_info_from_memory(data, len, &w, &h, &comp))
