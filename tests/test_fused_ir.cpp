@@ -9,6 +9,7 @@
 //   * within the fast-path tolerance of the scalar reference path;
 //   * the dispatcher's rules (when it fuses, path reporting), bad shapes.
 #include "support/golden.h"
+#include "support/images.h"
 #include "support/random.h"
 
 #include <cstring>
@@ -189,19 +190,6 @@ TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
                        doctest::Contains("batch must be 1"), esm::Error);
 }
 
-namespace {
-
-esm::Image stripes(int w, int h, int shift) {
-  esm::Image im;
-  im.width = w, im.height = h, im.channels = 3;
-  for (int y = 0; y < h; ++y)
-    for (int x = 0; x < w; ++x)
-      for (int c = 0; c < 3; ++c) im.pixels.push_back(static_cast<uint8_t>(((x + shift) * 5 + y * 11 + c * 70) % 256));
-  return im;
-}
-
-}  // namespace
-
 // The fused blocks are in the backbones, which the gwc and nc variants of a
 // size share: S's MobileNetV2 (projection fused; at 352 x 256 its block1.0
 // expands to 2.2 Mi floats) and the EfficientNet-B2 of M and L (SE blocks:
@@ -214,7 +202,7 @@ TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
   };
   for (const Run& run : {Run{"S-gwc", 352, 256}, Run{"S-nc", 352, 256}, Run{"M-gwc", 704, 256}, Run{"L-nc", 704, 256}}) {
     CAPTURE(run.name);
-    const esm::Image l = stripes(run.w, run.h, 0), r = stripes(run.w, run.h, 9);
+    const esm::Image l = esm_test::stripe_image(run.w, run.h, 0), r = esm_test::stripe_image(run.w, run.h, 9);
     esm::Model m = esm::Model::synthetic(esm::model_config_from_name(run.name), 2024);
     ops::reset_conv_path_counts();
     const esm::Disparity fused_d = m.infer(l, r);

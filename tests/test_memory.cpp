@@ -15,6 +15,7 @@
 // - Results do not depend on where tensors live: every run, planned or not,
 //   equals the run without an arena (every tensor a zero-filled allocation)
 //   bit for bit, and so does a run with stages kept.
+#include "support/images.h"
 #include "support/model_golden.h"
 
 // The replaced operator delete frees with std::free what operator new got
@@ -49,15 +50,6 @@ long allocations_of(F&& f) {
   f();
   g_counting = false;
   return g_allocations.load();
-}
-
-esm::Image pattern_image(int w, int h, int shift) {
-  esm::Image im;
-  im.width = w, im.height = h, im.channels = 3;
-  for (int y = 0; y < h; ++y)
-    for (int x = 0; x < w; ++x)
-      for (int c = 0; c < 3; ++c) im.pixels.push_back(static_cast<uint8_t>(((x + shift) * 7 + y * 13 + c * 50) % 256));
-  return im;
 }
 
 esm::Tensor pattern_tensor(const esm::Shape& s, uint64_t seed) {
@@ -119,7 +111,7 @@ TEST_CASE("memory: the counting hook sees allocations") {
 
 TEST_CASE("memory: repeated infer() at one size allocates nothing after the first") {
   esm::Model m = esm::Model::synthetic(esm::model_config_from_name("S-gwc"), 2024);
-  const esm::Image l = pattern_image(100, 70, 0), r = pattern_image(100, 70, 5);  // padded to 128 x 96
+  const esm::Image l = esm_test::stripe_image(100, 70, 0), r = esm_test::stripe_image(100, 70, 5);  // padded to 128 x 96
   esm::Disparity d;
   m.infer(l, r, d);  // the unplanned run: the arena plans from it (and d gets its storage)
   const std::vector<float> first = d.values;
@@ -138,35 +130,39 @@ TEST_CASE("memory: repeated infer() at one size allocates nothing after the firs
   CHECK(d4.values == d1.values);
 }
 
+namespace {
+// The first infer() of `m` on (l, r) plans; the second must allocate
+// nothing and give the same disparity.
+void check_second_run_allocation_free(esm::Model& m, const esm::Image& l, const esm::Image& r) {
+  esm::Disparity d;
+  m.infer(l, r, d);
+  const std::vector<float> first = d.values;
+  CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
+  CHECK(d.values == first);
+}
+}  // namespace
+
 TEST_CASE("memory: every variant runs allocation-free after the first run") {
-  const esm::Image l = pattern_image(64, 64, 0), r = pattern_image(64, 64, 3);
+  const esm::Image l = esm_test::stripe_image(64, 64, 0), r = esm_test::stripe_image(64, 64, 3);
   for (const esm_test::Variant6& v : esm_test::kVariants) {
     const std::string tag = v.tag;
     CAPTURE(tag);
     esm::Model m = esm::Model::synthetic(esm_test::config_of(v), 2024);
-    esm::Disparity d;
-    m.infer(l, r, d);
-    const std::vector<float> first = d.values;
-    CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
-    CHECK(d.values == first);
+    check_second_run_allocation_free(m, l, r);
   }
 }
 
 // The bf16 path (AMX or AVX512-BF16 kernels) too: its per-call buffers
 // (input copies, tap offsets, packed weights made on the first run) are kept.
 TEST_CASE("memory: the bf16 path runs allocation-free after the first run") {
-  const esm::Image l = pattern_image(100, 70, 0), r = pattern_image(100, 70, 3);  // padded to 128 x 96
+  const esm::Image l = esm_test::stripe_image(100, 70, 0), r = esm_test::stripe_image(100, 70, 3);  // padded to 128 x 96
   const bool bf16 = esm::ops::simd::best_bf16_kernel() != esm::ops::simd::Bf16Kernel::None;
   if (!bf16) MESSAGE("no AMX / AVX512-BF16 on this machine: the bf16 case runs as fp32");
   for (const char* name : {"S-gwc", "L-nc"}) {
     CAPTURE(name);
     esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
     m.set_precision(bf16 ? esm::ops::Precision::BF16 : esm::ops::Precision::FP32);
-    esm::Disparity d;
-    m.infer(l, r, d);
-    const std::vector<float> first = d.values;
-    CHECK(allocations_of([&] { m.infer(l, r, d); }) == 0);
-    CHECK(d.values == first);
+    check_second_run_allocation_free(m, l, r);
   }
 }
 

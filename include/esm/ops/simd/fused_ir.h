@@ -65,28 +65,13 @@ inline Scratch& fused_packed_b() {  // the projection's packed weights
   return s;
 }
 
-// GEMM rows r0 .. r1 of act(A * X) for a flat run of positions: X rows at
-// koff_step apart (K of them) starting at X, `n` positions, written to Y
-// (channel stride ldy) at offset `yoff` per channel.
+// act(A * X) for a flat run of `n` positions (setup_flat_gemm), on the
+// calling thread's workspace: the caller is inside a parallel region.
 inline void fused_gemm_run(const float* A, int64_t M, int64_t K, const float* X, int64_t x_len, int64_t koff_step,
                            int64_t n, const float* bias, Activation act, float* Y, int64_t ldy, int64_t yoff) {
   if (n <= 0) return;
   GemmConv& c = GemmConv::workspace(3);  // this thread's, reused
-  c.N = 1, c.G = 1, c.cout_g = M;
-  c.X = X;
-  c.x_len = x_len;
-  c.x_block = 0, c.slice = 0, c.row = n;
-  c.Y = Y;
-  c.OD = 1, c.OH = 1, c.OW = ldy;  // ldy = OD*OH*OW: the channel stride of Y
-  c.bias = bias;
-  c.act = act;
-  GemmPhase& P = c.add_phase();
-  P.K = K;
-  P.koff.resize(static_cast<std::size_t>(K));
-  for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * koff_step;
-  P.A = A;
-  P.UD = 1, P.UH = 1, P.UW = n;
-  P.rw = yoff;
+  setup_flat_gemm(c, A, M, K, X, x_len, koff_step, n, bias, act, Y, ldy, yoff);
   run_gemm_conv(c);
 }
 

@@ -425,6 +425,31 @@ inline void run_gemm_conv(const GemmConv& c) {
   run_gemm_conv(c, 0, [](int64_t) {});
 }
 
+// Sets `c` (a cleared workspace) up for one flat run of `n` positions:
+// rows 0..M of act(A * X + bias) with A packed (packed_weights_size(M, K)
+// floats, pack_panel), X row k at X + k * ldx (x_len floats readable), and
+// output channel m at Y + m * ldy + yoff. Used by gemm_bias_act and the
+// fused inverted-residual blocks (fused_ir.h).
+inline void setup_flat_gemm(GemmConv& c, const float* A, int64_t M, int64_t K, const float* X, int64_t x_len,
+                            int64_t ldx, int64_t n, const float* bias, Activation act, float* Y, int64_t ldy,
+                            int64_t yoff) {
+  c.N = 1, c.G = 1, c.cout_g = M;
+  c.X = X;
+  c.x_len = x_len;
+  c.x_block = 0, c.slice = 0, c.row = n;
+  c.Y = Y;
+  c.OD = 1, c.OH = 1, c.OW = ldy;  // ldy = OD*OH*OW: the channel stride of Y
+  c.bias = bias;
+  c.act = act;
+  GemmPhase& P = c.add_phase();
+  P.K = K;
+  P.koff.resize(static_cast<std::size_t>(K));
+  for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * ldx;
+  P.A = A;
+  P.UD = 1, P.UH = 1, P.UW = n;
+  P.rw = yoff;
+}
+
 // C[M x N] = act(bias[m] + A[M x K] * B[K x N]), all row-major with leading
 // dimensions lda, ldb and ldc = N (C contiguous). B must hold K rows of ldb
 // floats (the last row at least N). A plain SGEMM on the engine above.
@@ -434,21 +459,7 @@ inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64
   thread_local Scratch pack;
   float* Ap = pack.get(static_cast<std::size_t>(packed_weights_size(M, K)));
   GemmConv& c = GemmConv::workspace(3);
-  c.N = 1, c.G = 1, c.cout_g = M;
-  c.X = B;
-  c.x_len = (K - 1) * ldb + N;
-  if (K == 0) c.x_len = 0;
-  c.x_block = 0, c.slice = 0, c.row = N;
-  c.Y = C;
-  c.OD = 1, c.OH = 1, c.OW = N;
-  c.bias = bias;
-  c.act = act;
-  GemmPhase& P = c.add_phase();
-  P.K = K;
-  P.koff.resize(static_cast<std::size_t>(K));
-  for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * ldb;
-  P.A = Ap;
-  P.UW = N;
+  setup_flat_gemm(c, Ap, M, K, B, K == 0 ? 0 : (K - 1) * ldb + N, ldb, N, bias, act, C, N, 0);
   run_gemm_conv(c, ceil_div(M, kMR), [&](int64_t p) {
     pack_panel(Ap, M, K, p, [&](int64_t m, int64_t k) { return A[m * lda + k]; });
   });
