@@ -309,7 +309,9 @@ const char* kUsage =
     "Times the whole network on a deterministic synthetic input (see the source header);\n"
     "the last line is `median_ms=<x> min_ms=<y> max_ms=<z>`.\n"
     "When OMP_WAIT_POLICY is unset, esm-bench sets it to PASSIVE and re-executes itself once\n"
-    "(OpenMP spin-waiting is very slow on shared cores); set OMP_WAIT_POLICY=ACTIVE to opt out.\n";
+    "(OpenMP spin-waiting is very slow on shared cores); set OMP_WAIT_POLICY=ACTIVE to opt out.\n"
+    "ESM_PAIR_PARALLEL=1 runs the two images' feature branches side by side with --threads 2\n"
+    "(esm::Model::set_pair_parallel; the stage breakdown's profiled runs stay unpaired).\n";
 
 }  // namespace
 

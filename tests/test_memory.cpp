@@ -152,6 +152,24 @@ TEST_CASE("memory: every variant runs allocation-free after the first run") {
   }
 }
 
+// With two threads the feature branches run side by side, the right one
+// on the other thread and in the Model's second arena: both stay planned.
+TEST_CASE("memory: the paired feature branches run allocation-free after the first run") {
+  const int threads_before = esm::num_threads();
+  esm::set_num_threads(2);
+  const esm::Image l = esm_test::stripe_image(100, 70, 0), r = esm_test::stripe_image(100, 70, 3);  // padded to 128 x 96
+  for (const char* name : {"S-gwc", "M-nc", "L-gwc"}) {
+    CAPTURE(name);
+    esm::Model m = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
+    m.set_pair_parallel(true);
+    check_second_run_allocation_free(m, l, r);
+#if defined(_OPENMP)
+    CHECK(m.last_run_paired());
+#endif
+  }
+  esm::set_num_threads(threads_before);
+}
+
 // The bf16 path (AMX or AVX512-BF16 kernels) too: its per-call buffers
 // (input copies, tap offsets, packed weights made on the first run) are kept.
 TEST_CASE("memory: the bf16 path runs allocation-free after the first run") {

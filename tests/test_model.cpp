@@ -34,6 +34,7 @@
 //   * and re-run the ESM steps from the golden init_disp, where every ESM
 //     stage and the final map must again match tightly.
 #include "support/golden.h"
+#include "support/images.h"
 #include "support/model_golden.h"
 
 #include <algorithm>
@@ -399,4 +400,51 @@ TEST_CASE("model: Model::load reads an ESMW file and gives the same result as th
   m_cfg.variant = Variant::M;
   esm::save_esmw(path, m_cfg, tensors);
   CHECK_THROWS_AS(Model::load(path), esm::Error);
+}
+
+// With two threads the left and right feature branches run side by side
+// (Model::set_pair_parallel, model/esmstereo.h); the disparity must be the
+// serial one bit for bit, and the pairing must not be used where the
+// Model documents that it is not.
+TEST_CASE("model: the paired feature branches give the serial result bit for bit, all six variants") {
+  const int threads_before = esm::num_threads();
+  esm::set_num_threads(2);
+  const esm::Image l = stripe_image(96, 70, 0), r = stripe_image(96, 70, 4);  // padded to 96 x 96
+  for (const Variant6& v : kVariants) {
+    const std::string tag = v.tag;
+    CAPTURE(tag);
+    Model m = Model::synthetic(config_of(v), 2024);
+    m.set_pair_parallel(false);
+    const esm::Disparity serial = m.infer(l, r);
+    CHECK_FALSE(m.last_run_paired());
+    m.set_pair_parallel(true);
+    for (int call = 0; call < 2; ++call) {  // unplanned, then planned pair arena
+      const esm::Disparity paired = m.infer(l, r);
+#if defined(_OPENMP)
+      CHECK(m.last_run_paired());
+#endif
+      CHECK(paired.values == serial.values);
+    }
+  }
+  // Not paired: stages kept, profiled, one thread, bf16.
+  Model m = Model::synthetic(esm::model_config_from_name("S-gwc"), 2024);
+  m.set_pair_parallel(true);
+  const esm::Disparity paired = m.infer(l, r);
+  m.set_keep_stages(true);
+  CHECK(m.infer(l, r).values == paired.values);
+  CHECK_FALSE(m.last_run_paired());
+  m.set_keep_stages(false);
+  esm::Profiler prof;
+  m.set_profiler(&prof);
+  CHECK(m.infer(l, r).values == paired.values);
+  CHECK_FALSE(m.last_run_paired());
+  m.set_profiler(nullptr);
+  esm::set_num_threads(1);
+  CHECK(m.infer(l, r).values == paired.values);
+  CHECK_FALSE(m.last_run_paired());
+  esm::set_num_threads(2);
+  m.set_precision(esm::ops::Precision::BF16);
+  (void)m.infer(l, r);
+  CHECK_FALSE(m.last_run_paired());
+  esm::set_num_threads(threads_before);
 }

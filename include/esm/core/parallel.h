@@ -4,6 +4,8 @@
 #error "include <esm/esm.h>, not esm/core/parallel.h directly"
 #endif
 
+#include <exception>
+
 #if defined(_OPENMP)
 #include <omp.h>
 #endif
@@ -36,6 +38,38 @@ inline void set_num_threads(int n) {
 #else
   (void)n;
 #endif
+}
+
+// Runs f(0) and f(1): on two threads when OpenMP gives a team of two (each
+// branch's own parallel loops then run on its one thread, as nested regions
+// are inactive), else one after the other. Both run to the end; then the
+// exception of the first that threw, if any, is rethrown.
+template <class F>
+inline void parallel_pair(F&& f) {
+  std::exception_ptr err[2];
+#if defined(_OPENMP)
+#pragma omp parallel num_threads(2)
+  {
+    const int nth = omp_get_num_threads();
+    for (int b = omp_get_thread_num(); b < 2; b += nth) {
+      try {
+        f(b);
+      } catch (...) {
+        err[b] = std::current_exception();
+      }
+    }
+  }
+#else
+  for (int b = 0; b < 2; ++b) {
+    try {
+      f(b);
+    } catch (...) {
+      err[b] = std::current_exception();
+    }
+  }
+#endif
+  for (const std::exception_ptr& e : err)
+    if (e) std::rethrow_exception(e);
 }
 
 }  // namespace esm

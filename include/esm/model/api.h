@@ -44,6 +44,8 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -108,6 +110,12 @@ inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
 // The smallest padded side the network runs at: S's 1/16 cost volume needs
 // at least 4 cells (its 5x5 convolutions pad by 1), so S needs 64, M and L 32.
 inline int64_t min_padded_side(Variant v) { return v == Variant::S ? 64 : 32; }
+
+// ESM_PAIR_PARALLEL=1 (or on, yes) turns Model::set_pair_parallel's default on.
+inline bool pair_parallel_from_env() {
+  const char* e = std::getenv("ESM_PAIR_PARALLEL");
+  return e && (std::strcmp(e, "1") == 0 || std::strcmp(e, "on") == 0 || std::strcmp(e, "yes") == 0);
+}
 
 }  // namespace detail
 
@@ -267,8 +275,24 @@ class Model {
   void set_precision(ops::Precision p) { state().precision = p; }
   ops::Precision precision() const { return state().precision; }
 
-  // Bytes the activation arena holds (stable across calls at one size).
-  std::size_t arena_bytes() const { return state().arena.reserved(); }
+  // Pairing: with exactly two OpenMP threads, the left and right images'
+  // feature branches (backbone, FeatUp, stems, matching features: about two
+  // thirds of an S run) run side by side, one thread each, the right one in
+  // a second arena, instead of one after the other with every op split over
+  // both threads (model/esmstereo.h). Same result bit for bit. Measured at
+  // 384x1248 (bench/RESULTS.md): 10-20% faster, but the second arena holds
+  // the right branch's peak for the whole run (S-gwc +24 MiB, M +25 MiB,
+  // L +41 MiB; esm-depth S-gwc then needs ~109 MB instead of ~99 MB), so it
+  // is off by default; ESM_PAIR_PARALLEL=1 (on, yes) turns the default on.
+  // Not used while stages are kept, a profiler or conv trace is set, in
+  // bf16, or when called from inside a parallel region. Not synchronised.
+  void set_pair_parallel(bool on) { state().pair_parallel = on; }
+  bool pair_parallel() const { return state().pair_parallel; }
+  // Whether the last run did run its two feature branches side by side.
+  bool last_run_paired() const { return state().last_paired; }
+
+  // Bytes the activation arenas hold (stable across calls at one size).
+  std::size_t arena_bytes() const { return state().arena.reserved() + state().pair_arena.reserved(); }
 
  private:
   struct State {
@@ -281,6 +305,9 @@ class Model {
     model::WeightStore ws;
     model::EsmStereoNet net;
     Arena arena;
+    Arena pair_arena;  // the right image's feature branch when it runs beside the left one
+    bool pair_parallel = detail::pair_parallel_from_env();
+    bool last_paired = false;
     Tensor left_in, right_in;
     bool keep = false;
     int64_t max_pixels = kDefaultMaxPixels;
@@ -322,9 +349,11 @@ class Model {
                   " (infer() pads small images itself)");
     }
     s.arena.reset();
+    s.pair_arena.reset();
     const ops::ScopedPrecision precision(s.precision);  // this thread's convs, for this run
     model::RunContext ctx;
     ctx.arena = &s.arena;
+    if (s.pair_parallel) ctx.pair_arena = &s.pair_arena;
     ctx.profiler = s.profiler;
     if (s.profiler) s.profiler->add_run();
     if (s.keep) {
@@ -333,6 +362,8 @@ class Model {
     }
     Tensor out = s.net.forward(left, right, ctx, opt);
     s.arena.plan();  // a run off the arena's plan is planned now, in this call, not at the next one's start
+    s.pair_arena.plan();
+    s.last_paired = s.pair_arena.requested() > 0;  // only the right feature branch asks it for memory
     return out;
   }
 

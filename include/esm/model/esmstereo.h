@@ -68,11 +68,7 @@ class EsmStereoNet {
     const bool S = cfg_.variant == Variant::S;
 
     // Features.
-    // The backbone records its own timm-stage names; give it the arena (and profiler) only.
     Profiler::Scope stage_timer(ctx.profiler, kStageFeatures, true);
-    RunContext bctx;
-    bctx.arena = ctx.arena;
-    bctx.profiler = ctx.profiler;
     ctx.keep("input_left", left);
     ctx.keep("input_right", right);
     // This thread's feature lists, reused call after call (no allocation in
@@ -82,38 +78,66 @@ class EsmStereoNet {
     std::vector<Tensor>& fr = tl_fr;
     std::vector<Tensor>& sl = tl_sl;
     std::vector<Tensor>& sr = tl_sr;
-    backbone_.forward(left, bctx, fl);
-    backbone_.forward(right, bctx, fr);
-    ESM_CHECK(fl.size() == 5 && fr.size() == 5);
-    keep_list(ctx, "feat", fl, fr);
-    if (!S) {
-      feature_up_.forward_in_place(fl, ctx);
-      feature_up_.forward_in_place(fr, ctx);
-      keep_list(ctx, "featup", fl, fr);
-    }
     // Matching features at 1/cv: feature index 0 (L: 1/4), 1 (M: 1/8), 3 (S: 1/16).
     const std::size_t mi = cfg_.variant == Variant::L ? 0 : cfg_.variant == Variant::M ? 1 : 3;
-    // Memory: of the right image's features only the matching one is read from here on.
-    for (std::size_t i = 0; i < fr.size(); ++i)
-      if (i != mi) fr[i] = Tensor();
-    stems_.forward(left, ctx, sl);
-    if (S)  // S reads only the last stem (matching); L, M also stem_2 (last ESM step)
-      for (std::size_t i = 0; i + 1 < sl.size(); ++i) ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]), sl[i] = Tensor();
-    stems_.forward(right, ctx, sr);
-    for (std::size_t i = 0; i + 1 < sr.size(); ++i) ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]), sr[i] = Tensor();
-    for (std::size_t i = 0; i < sl.size(); ++i) {
-      if (sl[i].defined()) ctx.keep("stem_left_" + std::to_string(2 << i), sl[i]);
-      if (sr[i].defined()) ctx.keep("stem_right_" + std::to_string(2 << i), sr[i]);
+    Tensor ml, mr;
+    // One image's branch: backbone (+ FeatUp), stems, matching features.
+    auto branch = [&](bool left_side, const RunContext& c, std::vector<Tensor>& f, std::vector<Tensor>& st,
+                      Tensor& m) {
+      const Tensor& img = left_side ? left : right;
+      const char* side = left_side ? "left" : "right";
+      // The backbone records its own timm-stage names; give it the arena (and profiler) only.
+      RunContext bc;
+      bc.arena = c.arena;
+      bc.profiler = c.profiler;
+      backbone_.forward(img, bc, f);
+      ESM_CHECK(f.size() == 5);
+      keep_side(c, "feat", side, f);
+      if (!S) {
+        feature_up_.forward_in_place(f, c);
+        keep_side(c, "featup", side, f);
+      }
+      // Memory: of the right image's features only the matching one is read from here on.
+      if (!left_side)
+        for (std::size_t i = 0; i < f.size(); ++i)
+          if (i != mi) f[i] = Tensor();
+      stems_.forward(img, c, st);
+      // S reads only the last stem of each image (matching); L, M also the left stem_2 (last ESM step).
+      for (std::size_t i = 0; i < st.size(); ++i) {
+        if (c.keeping()) c.keep(str_cat("stem_", side, "_", 2 << i), st[i]);
+        if (i + 1 < st.size() && (S || !left_side)) st[i] = Tensor();
+      }
+      m = match_.forward(f[mi], st.back(), c);
+      if (c.keeping()) c.keep(str_cat("match_", side), m);
+      if (!left_side) f.clear(), st.clear();
+    };
+    // The two branches are independent: with two threads and a pair arena
+    // (Model::set_pair_parallel) each runs on its own thread, the right one
+    // in ctx.pair_arena, which beats splitting every op of both over two
+    // threads (docs/usage.md, "Threads"). Not while stages are kept, timed
+    // or traced (those sinks are one thread's), nor in bf16 (a conv packs
+    // its bf16 weights on its first run).
+    const bool pair = ctx.pair_arena != nullptr && !ctx.keeping() && ctx.profiler == nullptr && !in_parallel() &&
+                      num_threads() == 2 && ops::precision() == ops::Precision::FP32 && !ops::conv_trace_on();
+    if (pair) {
+      RunContext rc = ctx;
+      rc.arena = ctx.pair_arena;
+      const ops::ThreadSettings ts = ops::ThreadSettings::current();
+      parallel_pair([&](int b) {
+        const ops::ScopedThreadSettings same(ts);
+        if (b == 0)
+          branch(true, ctx, fl, sl, ml);
+        else
+          branch(false, rc, fr, sr, mr);
+      });
+    } else {
+      branch(true, ctx, fl, sl, ml);
+      branch(false, ctx, fr, sr, mr);
     }
-    Tensor ml = match_.forward(fl[mi], sl.back(), ctx);
-    Tensor mr = match_.forward(fr[mi], sr.back(), ctx);
-    ctx.keep("match_left", ml);
-    ctx.keep("match_right", mr);
+    ESM_CHECK(fr.empty() && sr.empty());
     // Memory: drop every tensor the rest of the pass does not read, so the
-    // arena can reuse it (the right image's features and stems; S: stems and
-    // 1/32; M: x32; L: x16, x32, stems but stem_2).
-    fr.clear();
-    sr.clear();
+    // arena can reuse it (the right image's features and stems, dropped in
+    // its branch; S: stems and 1/32; M: x32; L: x16, x32, stems but stem_2).
     switch (cfg_.variant) {
       case Variant::S: sl.clear(), fl[4] = Tensor(); break;
       case Variant::M: sl.resize(1), fl[3] = Tensor(); break;
@@ -202,13 +226,10 @@ class EsmStereoNet {
   }
 
  private:
-  static void keep_list(const RunContext& ctx, const std::string& tag, const std::vector<Tensor>& l,
-                        const std::vector<Tensor>& r) {
+  // Keeps f[i] as "<tag>_<side>_<i>" ("feat_left_0", ...) when stages are kept.
+  static void keep_side(const RunContext& ctx, const char* tag, const char* side, const std::vector<Tensor>& f) {
     if (!ctx.keeping()) return;
-    for (std::size_t i = 0; i < l.size(); ++i) {
-      ctx.keep(tag + "_left_" + std::to_string(i), l[i]);
-      ctx.keep(tag + "_right_" + std::to_string(i), r[i]);
-    }
+    for (std::size_t i = 0; i < f.size(); ++i) ctx.keep(str_cat(tag, "_", side, "_", i), f[i]);
   }
 
   static void check_input(const Tensor& x, const char* which) {

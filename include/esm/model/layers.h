@@ -75,6 +75,10 @@ struct RunContext {
   Arena* arena = nullptr;                         // null: plain allocations
   std::map<std::string, Tensor>* stages = nullptr;  // null: stages not kept
   Profiler* profiler = nullptr;                   // null: nothing timed
+  // A second arena for the right image's feature branch, which then runs
+  // on its own thread beside the left one (model/esmstereo.h, "pair");
+  // null: the branches run one after the other.
+  Arena* pair_arena = nullptr;
 
   Tensor alloc(const Shape& s) const { return arena ? arena->alloc(s) : Tensor::zeros(s); }
   // Contents unspecified (Arena::alloc_uninit): only for outputs the op overwrites completely.

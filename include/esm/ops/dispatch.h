@@ -53,7 +53,7 @@
 //   reset_conv_path_counts()
 //   set_conv_trace(fn, user)    fn(user, info) after every dispatched conv (any thread), with
 //                               shapes, parameters, path and wall time; nullptr switches it off.
-//                               Set it while no conv runs.
+//                               Set it while no conv runs. conv_trace_on() says whether one is set.
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/dispatch.h directly"
@@ -299,6 +299,34 @@ class ScopedBf16Kernel : detail::ScopedThreadSetting {
   explicit ScopedBf16Kernel(simd::Bf16Kernel k) : ScopedThreadSetting(detail::thread_bf16_kernel_override(), int(k)) {}
 };
 
+// The calling thread's overrides (policy, precision, fusion, bf16 kernel),
+// captured to be applied in another thread that works for it (the model's
+// left/right feature branches, model/esmstereo.h): that thread's convs then
+// run as the caller's would.
+struct ThreadSettings {
+  int policy = -1, precision = -1, fusion = -1, bf16_kernel = -1;
+  static ThreadSettings current() {
+    ThreadSettings t;
+    t.policy = detail::thread_policy_override();
+    t.precision = detail::thread_precision_override();
+    t.fusion = detail::thread_fusion_override();
+    t.bf16_kernel = detail::thread_bf16_kernel_override();
+    return t;
+  }
+};
+// Applies captured ThreadSettings on the calling thread for the lifetime of the object.
+class ScopedThreadSettings {
+ public:
+  explicit ScopedThreadSettings(const ThreadSettings& t)
+      : policy_(detail::thread_policy_override(), t.policy),
+        precision_(detail::thread_precision_override(), t.precision),
+        fusion_(detail::thread_fusion_override(), t.fusion),
+        bf16_kernel_(detail::thread_bf16_kernel_override(), t.bf16_kernel) {}
+
+ private:
+  detail::ScopedThreadSetting policy_, precision_, fusion_, bf16_kernel_;
+};
+
 // Whether a forward conv with this (validated) geometry runs in bf16 when the
 // precision is BF16 and a bf16 kernel is available (see "Precision" above).
 inline bool bf16_conv_eligible(ConvOp op, const detail::ConvGeom& g) {
@@ -314,6 +342,7 @@ inline void reset_conv_path_counts() {
   for (auto& row : detail::dispatch_state().counts)
     for (auto& c : row) c.store(0);
 }
+inline bool conv_trace_on() { return detail::dispatch_state().trace.load() != nullptr; }
 inline void set_conv_trace(ConvTraceFn fn, void* user = nullptr) {
   detail::dispatch_state().trace_user.store(user);
   detail::dispatch_state().trace.store(fn);
