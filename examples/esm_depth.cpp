@@ -103,7 +103,7 @@ const char* const kUsage =
     "  OMP_WAIT_POLICY    when unset, esm-depth sets it to PASSIVE and re-executes itself once\n"
     "                     (OpenMP spin-waiting is very slow on shared cores); ACTIVE opts out\n"
     "  ESM_PAIR_PARALLEL=1  with --threads 2 on the CPU, run the left and right images' feature\n"
-    "                     branches side by side (10-20% faster, ~10-60 MB more memory; docs/usage.md)\n";
+    "                     branches side by side (S-gwc ~15% faster, 10-60 MB more memory; docs/usage.md)\n";
 
 // ---------------------------------------------------------------------------
 // Paths.

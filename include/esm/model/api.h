@@ -280,7 +280,8 @@ class Model {
   // thirds of an S run) run side by side, one thread each, the right one in
   // a second arena, instead of one after the other with every op split over
   // both threads (model/esmstereo.h). Same result bit for bit. Measured at
-  // 384x1248 (bench/RESULTS.md): 10-20% faster, but the second arena holds
+  // 384x1248 (bench/RESULTS.md): S-gwc 14-19% and M-gwc 3-15% faster by
+  // median on a noisy 2-core machine, but the second arena holds
   // the right branch's peak for the whole run (S-gwc +24 MiB, M +25 MiB,
   // L +41 MiB; esm-depth S-gwc then needs ~109 MB instead of ~99 MB), so it
   // is off by default; ESM_PAIR_PARALLEL=1 (on, yes) turns the default on.
