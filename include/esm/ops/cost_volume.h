@@ -122,7 +122,7 @@ inline void gwc_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int
     thread_local std::vector<double> acc;
     if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
 #if defined(_OPENMP)
-#pragma omp for schedule(dynamic, 1)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
     for (int64_t t = 0; t < planes; ++t) {
       const int64_t j = t % nd, g = (t / nd) % G, n = t / (nd * G);

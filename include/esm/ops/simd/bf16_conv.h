@@ -475,7 +475,7 @@ inline void conv_forward_bf16(const float* x, const Bf16Weights& W, const float*
       alignas(64) float acc[32 * 32];
       detail::TileSeg seg[33];
 #if defined(_OPENMP)
-#pragma omp for schedule(dynamic, 4)
+#pragma omp for schedule(dynamic, 4) nowait  // the region's end is the barrier
 #endif
       for (int64_t ti = 0; ti < ntasks; ++ti) {
         const int64_t qb = ti % qblocks, ud = (ti / qblocks) % UD, n = ti / (qblocks * UD);

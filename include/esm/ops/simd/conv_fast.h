@@ -552,7 +552,7 @@ inline void conv_depthwise2d(const float* x, const float* w, const float* bias, 
     float* pb = tbuf.get(static_cast<std::size_t>(plane + slack));
     std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
 #if defined(_OPENMP)
-#pragma omp for schedule(dynamic, 1)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
     for (int64_t pc = 0; pc < planes; ++pc) {
       const int64_t c = pc % C;

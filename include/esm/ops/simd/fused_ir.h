@@ -128,7 +128,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
     int64_t toff[64];
     const int64_t ktaps[3] = {1, k, k}, kdil[3] = {1, 1, 1};
 #if defined(_OPENMP)
-#pragma omp for schedule(static, 1)
+#pragma omp for schedule(static, 1) nowait  // the region's end is the barrier
 #endif
     for (int64_t sg = 0; sg < nseg; ++sg) {
       const int64_t sa = OH * sg / nseg, sb = OH * (sg + 1) / nseg;

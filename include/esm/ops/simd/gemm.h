@@ -336,10 +336,15 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
 #pragma omp parallel if (parallel)
 #endif
   {
+    // Every thread sees the same nprep: with nothing to prepare the loop and
+    // its barrier are skipped (under passive waiting each barrier costs a
+    // sleeping thread's wake-up, tens of microseconds on a VM).
+    if (nprep > 0) {
 #if defined(_OPENMP)
 #pragma omp for schedule(static)
 #endif
-    for (int64_t i = 0; i < nprep; ++i) prep(i);
+      for (int64_t i = 0; i < nprep; ++i) prep(i);
+    }
     // This thread's copy of a tail tile, sized here by every thread of the
     // team (which thread gets the tail task varies): a repeated call then
     // never grows it, on any thread.
@@ -347,7 +352,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
     packed.get(static_cast<std::size_t>(std::max<int64_t>(k_max, 1) * kNR));
     detail::TileSeg seg[kNR + 1];
 #if defined(_OPENMP)
-#pragma omp for schedule(dynamic, 1)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
     for (int64_t ti = 0; ti < ntasks; ++ti) {
       const GemmTask& T = tasks[static_cast<std::size_t>(ti)];
