@@ -20,6 +20,8 @@
 // backbone, stems and matching head; those layers count twice per frame).
 #include <esm/esm.h>
 
+#include "../examples/common/cli.h"
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -386,6 +388,7 @@ int run_model(const std::string& v, double peak, ops::Precision prec) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  esm_cli::ensure_bounded_omp_wait(argv);
   int threads = esm::num_threads(), reps = 5;
   double ref_max_gflop = 0.15;
   std::string filter, model_variant;
@@ -429,9 +432,11 @@ int main(int argc, char** argv) {
       std::fclose(f);
     }
     const char* wp = std::getenv("OMP_WAIT_POLICY");
-    std::printf("load average %.2f (1 min), OMP_WAIT_POLICY=%s%s\n", l1, wp ? wp : "(unset)",
+    const char* sc = std::getenv("GOMP_SPINCOUNT");
+    std::printf("load average %.2f (1 min), OMP_WAIT_POLICY=%s, GOMP_SPINCOUNT=%s%s\n", l1, wp ? wp : "(unset)",
+                sc ? sc : "(unset)",
                 l1 > 1.5 && !(wp && (wp[0] == 'p' || wp[0] == 'P'))
-                    ? "  [shared machine: OMP_WAIT_POLICY=passive avoids spinning threads stealing the cores]"
+                    ? "  [busy machine: OMP_WAIT_POLICY=passive keeps idle threads off the shared cores]"
                     : "");
   }
   const double peak1 = fma_peak_gflops(1);

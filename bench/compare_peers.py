@@ -432,9 +432,10 @@ def main() -> int:
     if "esm" in a.peers:
         head.append(f"esm-bench: {os.path.relpath(os.path.abspath(a.esm_bench), REPO)} ({esm_build_info(a.esm_bench)}); "
                     f"ESM_CONV_PATH={a.esm_conv_path or os.environ.get('ESM_CONV_PATH', '(unset)')}; "
-                    f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset: esm-bench sets PASSIVE)')}, "
+                    f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
                     f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', '(unset)')} "
-                    f"(ONNX Runtime's own thread pool spins by default)")
+                    f"(all unset: esm-bench bounds the spin itself, GOMP_SPINCOUNT=5000; "
+                    f"ONNX Runtime's own thread pool spins by default)")
     for r in results:
         if "esm_summary" in r:
             head.append(f"esm-bench {r['variant']} summary: {r['esm_summary']}")

@@ -308,15 +308,16 @@ const char* kUsage =
     "                 [--no-stages] [--layers] [--dump-output OUT.npy|OUT.pfm] [--dump-input IN.npy] [--serve]\n"
     "Times the whole network on a deterministic synthetic input (see the source header);\n"
     "the last line is `median_ms=<x> min_ms=<y> max_ms=<z>`.\n"
-    "When OMP_WAIT_POLICY is unset, esm-bench sets it to PASSIVE and re-executes itself once\n"
-    "(OpenMP spin-waiting is very slow on shared cores); set OMP_WAIT_POLICY=ACTIVE to opt out.\n"
+    "When none of OMP_WAIT_POLICY, GOMP_SPINCOUNT and KMP_BLOCKTIME is set, esm-bench bounds\n"
+    "OpenMP's idle spinning (GOMP_SPINCOUNT=5000, KMP_BLOCKTIME=0) and re-executes itself once;\n"
+    "set OMP_WAIT_POLICY=PASSIVE on cores shared with other busy programs, ACTIVE on dedicated ones.\n"
     "ESM_PAIR_PARALLEL=1 runs the two images' feature branches side by side with --threads 2\n"
     "(esm::Model::set_pair_parallel; the stage breakdown's profiled runs stay unpaired).\n";
 
 }  // namespace
 
 int main(int argc, char** argv) {
-  esm_cli::ensure_passive_omp_wait(argv);
+  esm_cli::ensure_bounded_omp_wait(argv);
   return esm_cli::run_tool("esm-bench", [&]() -> int {
     for (int i = 1; i < argc; ++i) {
       const std::string a = argv[i];

@@ -100,8 +100,10 @@ const char* const kUsage =
     "  --profile          print a per-stage and per-layer time table\n"
     "  --version, --help\n"
     "environment:\n"
-    "  OMP_WAIT_POLICY    when unset, esm-depth sets it to PASSIVE and re-executes itself once\n"
-    "                     (OpenMP spin-waiting is very slow on shared cores); ACTIVE opts out\n"
+    "  OMP_WAIT_POLICY    when it, GOMP_SPINCOUNT and KMP_BLOCKTIME are all unset, esm-depth bounds\n"
+    "                     OpenMP's idle spinning (GOMP_SPINCOUNT=5000, KMP_BLOCKTIME=0) and\n"
+    "                     re-executes itself once; PASSIVE suits cores shared with other busy\n"
+    "                     programs, ACTIVE dedicated ones\n"
     "  ESM_PAIR_PARALLEL=1  with --threads 2 on the CPU, run the left and right images' feature\n"
     "                     branches side by side (S-gwc ~15% faster, 10-60 MB more memory; docs/usage.md)\n";
 
@@ -750,7 +752,7 @@ int run_sequence(const esm_cli::Args& a) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  esm_cli::ensure_passive_omp_wait(argv);
+  esm_cli::ensure_bounded_omp_wait(argv);
   return esm_cli::run_tool("esm-depth", [&]() -> int {
     for (int i = 1; i < argc; ++i) {
       const std::string s = argv[i];

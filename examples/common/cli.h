@@ -17,25 +17,39 @@
 
 namespace esm_cli {
 
-// OpenMP's default wait policy spins idle threads for a while after every
-// parallel region; on shared or oversubscribed cores that costs 2-10x (the
-// spinning threads steal the cores the working ones need). libgomp reads
-// OMP_WAIT_POLICY once, at program load, so setting it from main is too
-// late: when it is unset, this sets OMP_WAIT_POLICY=PASSIVE and re-executes
-// the program once (execv of /proc/self/exe with the same arguments). The
-// marker ESM_REEXECED guards against loops; if the exec fails (no /proc,
-// not Linux) the program simply goes on with the default policy. An
-// explicitly set OMP_WAIT_POLICY (e.g. ACTIVE on dedicated cores) is kept.
+// How long idle OpenMP threads spin before they sleep. An inference runs
+// some 450 parallel regions and 280 barriers (S-gwc); with sleeping threads
+// (OMP_WAIT_POLICY=PASSIVE) every one of them first wakes a thread, tens of
+// microseconds each on a VM, and S-gwc at 384x1248 on 2 threads took
+// 189-203 ms instead of 156 ms (bench/RESULTS.md, 2026-12-14). libgomp's own
+// default spins up to ~3 ms and ACTIVE spins without end: on shared or
+// oversubscribed cores those made an inference 2-10x slower. So the tools
+// bound the spin: when none of OMP_WAIT_POLICY, GOMP_SPINCOUNT and
+// KMP_BLOCKTIME is set, this sets GOMP_SPINCOUNT=kToolSpinCount (libgomp:
+// a few tens to a few hundred microseconds, by the CPU's `pause` latency)
+// and KMP_BLOCKTIME=0 (LLVM's libomp: sleep at once; it has no finer
+// setting) and re-executes the program once, since both runtimes read them
+// only at program load (execv of /proc/self/exe with the same arguments).
+// The marker ESM_REEXECED guards against loops; if the exec fails (no
+// /proc, not Linux) the program goes on with the runtime's default. Any of
+// the three set by the user is kept: OMP_WAIT_POLICY=PASSIVE on a machine
+// shared with other busy programs, ACTIVE on dedicated cores.
 // Call it first thing in main.
-inline void ensure_passive_omp_wait(char** argv) {
+constexpr const char* kToolSpinCount = "5000";
+
+inline void ensure_bounded_omp_wait(char** argv) {
 #if defined(__linux__)
-  if (std::getenv("OMP_WAIT_POLICY") != nullptr || std::getenv("ESM_REEXECED") != nullptr) return;
-  if (setenv("OMP_WAIT_POLICY", "PASSIVE", 1) != 0) return;
-  if (setenv("ESM_REEXECED", "1", 1) != 0) return;
-  std::fflush(nullptr);
-  execv("/proc/self/exe", argv);
-  // exec failed: go on as before (the policy stays libgomp's default).
-  unsetenv("OMP_WAIT_POLICY");
+  for (const char* v : {"OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "ESM_REEXECED"})
+    if (std::getenv(v) != nullptr) return;
+  const bool set = setenv("GOMP_SPINCOUNT", kToolSpinCount, 1) == 0 && setenv("KMP_BLOCKTIME", "0", 1) == 0 &&
+                   setenv("ESM_REEXECED", "1", 1) == 0;
+  if (set) {
+    std::fflush(nullptr);
+    execv("/proc/self/exe", argv);
+  }
+  // setenv or exec failed: go on as before (the runtime's default policy).
+  unsetenv("GOMP_SPINCOUNT");
+  unsetenv("KMP_BLOCKTIME");
   unsetenv("ESM_REEXECED");
 #else
   (void)argv;
