@@ -213,15 +213,19 @@ class Model {
     const int64_t min_side = detail::min_padded_side(s.cfg.variant);
     const int64_t Hp = std::max(detail::round_up32(H), min_side), Wp = std::max(detail::round_up32(W), min_side);
     if (!pixels_fit(s, Hp, Wp)) check_pixels(s, Hp, Wp, str_cat(W, "x", H, " images (padded to ", Wp, "x", Hp, ")"));
+    // The normalised inputs live in the arenas, the right one in the pair
+    // arena when its branch runs there: each is gone once its branch's
+    // backbone and stems have read it (S-gwc at KITTI size: 5.6 MB each).
     const Shape in{1, 3, Hp, Wp};
-    if (!s.left_in.defined() || s.left_in.shape() != in) {
-      s.left_in = Tensor::zeros(in);
-      s.right_in = Tensor::zeros(in);
-    }
     const int64_t top = Hp - H;
-    detail::normalise_into(left, s.left_in, top);
-    detail::normalise_into(right, s.right_in, top);
-    Tensor full = run(s.left_in, s.right_in, model::ForwardOptions());
+    reset_arenas(s);
+    const ops::ScopedPrecision precision(s.precision);  // pairs() reads it
+    model::RunContext ctx = run_context(s);
+    Tensor li = s.arena.alloc_uninit(in);
+    Tensor ri = (model::EsmStereoNet::pairs(ctx) ? s.pair_arena : s.arena).alloc_uninit(in);
+    detail::normalise_into(left, li, top);
+    detail::normalise_into(right, ri, top);
+    Tensor full = run_reset(std::move(li), std::move(ri), ctx, model::ForwardOptions());
     d.width = left.width;
     d.height = left.height;
     d.values.resize(static_cast<std::size_t>(H * W));
@@ -309,7 +313,6 @@ class Model {
     Arena pair_arena;  // the right image's feature branch when it runs beside the left one
     bool pair_parallel = detail::pair_parallel_from_env();
     bool last_paired = false;
-    Tensor left_in, right_in;
     bool keep = false;
     int64_t max_pixels = kDefaultMaxPixels;
     std::mutex mu;  // held by infer* for the whole call
@@ -349,19 +352,30 @@ class Model {
                   " model needs padded inputs of at least ", min_side, "x", min_side, ", got ", W, "x", H,
                   " (infer() pads small images itself)");
     }
+    reset_arenas(s);
+    return run_reset(left, right, run_context(s), opt);
+  }
+
+  // Starts a run: the memory of the last one becomes available again.
+  static void reset_arenas(State& s) {
     s.arena.reset();
     s.pair_arena.reset();
-    const ops::ScopedPrecision precision(s.precision);  // this thread's convs, for this run
+  }
+  static model::RunContext run_context(State& s) {
     model::RunContext ctx;
     ctx.arena = &s.arena;
     if (s.pair_parallel) ctx.pair_arena = &s.pair_arena;
     ctx.profiler = s.profiler;
+    if (s.keep) ctx.stages = &s.stages;
+    return ctx;
+  }
+  // The forward pass of a run whose arenas were just reset.
+  Tensor run_reset(Tensor left, Tensor right, const model::RunContext& ctx, const model::ForwardOptions& opt) {
+    State& s = state();
+    const ops::ScopedPrecision precision(s.precision);  // this thread's convs, for this run
     if (s.profiler) s.profiler->add_run();
-    if (s.keep) {
-      s.stages.clear();
-      ctx.stages = &s.stages;
-    }
-    Tensor out = s.net.forward(left, right, ctx, opt);
+    if (s.keep) s.stages.clear();
+    Tensor out = s.net.forward(std::move(left), std::move(right), ctx, opt);
     s.arena.plan();  // a run off the arena's plan is planned now, in this call, not at the next one's start
     s.pair_arena.plan();
     s.last_paired = s.pair_arena.requested() > 0;  // only the right feature branch asks it for memory

@@ -274,9 +274,11 @@ class Backbone {
     return feats;
   }
   // The same into `feats` (cleared first; a reused vector allocates nothing).
-  void forward(const Tensor& x, const RunContext& ctx, std::vector<Tensor>& feats) const {
+  // x by value: a caller that moves its input in lets it die after the stem conv.
+  void forward(Tensor x, const RunContext& ctx, std::vector<Tensor>& feats) const {
     feats.clear();
     Tensor h = stem(x, ctx);
+    x = Tensor();
     ctx.keep("feature.stem", h);
     for (int s = 0; s < kBackboneStages; ++s) {
       h = stage(s, std::move(h), ctx);

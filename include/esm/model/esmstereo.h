@@ -59,8 +59,21 @@ class EsmStereoNet {
   const ModelConfig& config() const { return cfg_; }
   const VariantDims& dims() const { return dims_; }
 
-  Tensor forward(const Tensor& left, const Tensor& right, const RunContext& ctx,
-                 const ForwardOptions& opt = ForwardOptions()) const {
+  // Whether forward() runs the two feature branches side by side: with two
+  // threads and a pair arena (Model::set_pair_parallel) each runs on its own
+  // thread, the right one in ctx.pair_arena, which beats splitting every op
+  // of both over two threads (docs/usage.md, "Threads"). Not while stages
+  // are kept, timed or traced (those sinks are one thread's), nor in bf16 (a
+  // conv packs its bf16 weights on its first run).
+  static bool pairs(const RunContext& ctx) {
+    return ctx.pair_arena != nullptr && !ctx.keeping() && ctx.profiler == nullptr && !in_parallel() &&
+           num_threads() == 2 && ops::precision() == ops::Precision::FP32 && !ops::conv_trace_on();
+  }
+
+  // left, right: [1, 3, H, W], normalised and padded. Taken by value: a
+  // caller that moves them in (Model::infer, whose inputs live in the
+  // arenas) lets each image's memory go once its branch has read it.
+  Tensor forward(Tensor left, Tensor right, const RunContext& ctx, const ForwardOptions& opt = ForwardOptions()) const {
     check_input(left, "left");
     check_input(right, "right");
     ESM_REQUIRE(left.shape() == right.shape(), ErrorCode::ShapeMismatch, "left image ", left.shape().str(),
@@ -84,13 +97,33 @@ class EsmStereoNet {
     // One image's branch: backbone (+ FeatUp), stems, matching features.
     auto branch = [&](bool left_side, const RunContext& c, std::vector<Tensor>& f, std::vector<Tensor>& st,
                       Tensor& m) {
-      const Tensor& img = left_side ? left : right;
+      Tensor& img = left_side ? left : right;
       const char* side = left_side ? "left" : "right";
+      // Memory: the image is read by the backbone's first conv and the
+      // stems only. Where only the last (smallest) stem is kept (S; the
+      // right image), the stems run first and the backbone drops the image
+      // after its first conv, before its peak. The left stem_2 of L and M
+      // (read by the last ESM step) would outweigh the image there, so that
+      // side runs the stems last.
+      const bool stems_first = S || !left_side;
+      // S reads only the last stem of each image (matching); L, M also the left stem_2.
+      auto stems = [&]() {
+        stems_.forward(img, c, st);
+        if (!stems_first) img = Tensor();
+        for (std::size_t i = 0; i < st.size(); ++i) {
+          if (c.keeping()) c.keep(str_cat("stem_", side, "_", 2 << i), st[i]);
+          if (i + 1 < st.size() && (S || !left_side)) st[i] = Tensor();
+        }
+      };
+      if (stems_first) stems();
       // The backbone records its own timm-stage names; give it the arena (and profiler) only.
       RunContext bc;
       bc.arena = c.arena;
       bc.profiler = c.profiler;
-      backbone_.forward(img, bc, f);
+      if (stems_first)
+        backbone_.forward(std::move(img), bc, f);
+      else
+        backbone_.forward(img, bc, f);
       ESM_CHECK(f.size() == 5);
       keep_side(c, "feat", side, f);
       if (!S) {
@@ -101,24 +134,13 @@ class EsmStereoNet {
       if (!left_side)
         for (std::size_t i = 0; i < f.size(); ++i)
           if (i != mi) f[i] = Tensor();
-      stems_.forward(img, c, st);
-      // S reads only the last stem of each image (matching); L, M also the left stem_2 (last ESM step).
-      for (std::size_t i = 0; i < st.size(); ++i) {
-        if (c.keeping()) c.keep(str_cat("stem_", side, "_", 2 << i), st[i]);
-        if (i + 1 < st.size() && (S || !left_side)) st[i] = Tensor();
-      }
+      if (!stems_first) stems();
       m = match_.forward(f[mi], st.back(), c);
       if (c.keeping()) c.keep(str_cat("match_", side), m);
       if (!left_side) f.clear(), st.clear();
     };
-    // The two branches are independent: with two threads and a pair arena
-    // (Model::set_pair_parallel) each runs on its own thread, the right one
-    // in ctx.pair_arena, which beats splitting every op of both over two
-    // threads (docs/usage.md, "Threads"). Not while stages are kept, timed
-    // or traced (those sinks are one thread's), nor in bf16 (a conv packs
-    // its bf16 weights on its first run).
-    const bool pair = ctx.pair_arena != nullptr && !ctx.keeping() && ctx.profiler == nullptr && !in_parallel() &&
-                      num_threads() == 2 && ops::precision() == ops::Precision::FP32 && !ops::conv_trace_on();
+    // The two branches are independent (pairs(): side by side or not).
+    const bool pair = pairs(ctx);
     if (pair) {
       RunContext rc = ctx;
       rc.arena = ctx.pair_arena;
