@@ -47,26 +47,21 @@ inline void set_num_threads(int n) {
 template <class F>
 inline void parallel_pair(F&& f) {
   std::exception_ptr err[2];
-#if defined(_OPENMP)
-#pragma omp parallel num_threads(2)
-  {
-    const int nth = omp_get_num_threads();
-    for (int b = omp_get_thread_num(); b < 2; b += nth) {
-      try {
-        f(b);
-      } catch (...) {
-        err[b] = std::current_exception();
-      }
-    }
-  }
-#else
-  for (int b = 0; b < 2; ++b) {
+  auto run = [&](int b) {
     try {
       f(b);
     } catch (...) {
       err[b] = std::current_exception();
     }
+  };
+#if defined(_OPENMP)
+#pragma omp parallel num_threads(2)
+  {
+    const int nth = omp_get_num_threads();
+    for (int b = omp_get_thread_num(); b < 2; b += nth) run(b);
   }
+#else
+  for (int b = 0; b < 2; ++b) run(b);
 #endif
   for (const std::exception_ptr& e : err)
     if (e) std::rethrow_exception(e);

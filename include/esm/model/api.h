@@ -45,7 +45,6 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstdlib>
-#include <cstring>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -112,10 +111,7 @@ inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
 inline int64_t min_padded_side(Variant v) { return v == Variant::S ? 64 : 32; }
 
 // ESM_PAIR_PARALLEL=1 (or on, yes) turns Model::set_pair_parallel's default on.
-inline bool pair_parallel_from_env() {
-  const char* e = std::getenv("ESM_PAIR_PARALLEL");
-  return e && (std::strcmp(e, "1") == 0 || std::strcmp(e, "on") == 0 || std::strcmp(e, "yes") == 0);
-}
+inline bool pair_parallel_from_env() { return ops::detail::env_switch("ESM_PAIR_PARALLEL", false); }
 
 }  // namespace detail
 

@@ -188,10 +188,16 @@ inline int& thread_fusion_override() {  // -1: none
   return f;
 }
 // ESM_FUSION=0 (or off, no) turns the fused block paths off; anything else or unset: on.
-inline int fusion_from_env() {
-  const char* e = std::getenv("ESM_FUSION");
-  return e && (std::strcmp(e, "0") == 0 || std::strcmp(e, "off") == 0 || std::strcmp(e, "no") == 0) ? 0 : 1;
+// An on/off switch from the environment variable `name`: "1", "on", "yes"
+// switch it on, "0", "off", "no" off; unset or anything else: default_on.
+inline bool env_switch(const char* name, bool default_on) {
+  const char* e = std::getenv(name);
+  if (e == nullptr) return default_on;
+  if (std::strcmp(e, "1") == 0 || std::strcmp(e, "on") == 0 || std::strcmp(e, "yes") == 0) return true;
+  if (std::strcmp(e, "0") == 0 || std::strcmp(e, "off") == 0 || std::strcmp(e, "no") == 0) return false;
+  return default_on;
 }
+inline int fusion_from_env() { return env_switch("ESM_FUSION", true) ? 1 : 0; }
 inline int& thread_bf16_kernel_override() {  // -1: none (best available)
   thread_local int k = -1;
   return k;

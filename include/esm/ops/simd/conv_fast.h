@@ -159,9 +159,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   c.bias = bias;
   c.act = act;
   GemmPhase& ph = c.add_phase();
-  ph.K = K;
-  ph.koff.resize(static_cast<std::size_t>(K));
-  for (int64_t k = 0; k < K; ++k) ph.koff[static_cast<std::size_t>(k)] = k * P;
+  ph.set_row_stride(K, P);
   ph.A = Ap;
   ph.a_group_stride = gstride;
   if (!padded) {  // one flat run of P positions

@@ -56,6 +56,14 @@ struct GemmPhase {
   int64_t a_group_stride = 0;   // floats between the packed weights of consecutive groups
   int64_t UD = 1, UH = 1, UW = 1;  // output grid of the phase
   int64_t rd = 0, rh = 0, rw = 0;  // y position = stride * u + r per dim
+
+  // K rows of B, row k at k * stride (a 1x1 conv's input channels, a plain
+  // GEMM's rows). koff keeps its storage: no allocation in steady state.
+  void set_row_stride(int64_t k_rows, int64_t stride) {
+    K = k_rows;
+    koff.resize(static_cast<std::size_t>(K));
+    for (int64_t k = 0; k < K; ++k) koff[static_cast<std::size_t>(k)] = k * stride;
+  }
 };
 
 // The whole problem: input buffer, output tensor, phases.
@@ -447,9 +455,7 @@ inline void setup_flat_gemm(GemmConv& c, const float* A, int64_t M, int64_t K, c
   c.bias = bias;
   c.act = act;
   GemmPhase& P = c.add_phase();
-  P.K = K;
-  P.koff.resize(static_cast<std::size_t>(K));
-  for (int64_t k = 0; k < K; ++k) P.koff[static_cast<std::size_t>(k)] = k * ldx;
+  P.set_row_stride(K, ldx);
   P.A = A;
   P.UD = 1, P.UH = 1, P.UW = n;
   P.rw = yoff;
