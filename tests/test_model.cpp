@@ -404,8 +404,8 @@ TEST_CASE("model: Model::load reads an ESMW file and gives the same result as th
 
 // With two threads the left and right feature branches run side by side
 // (Model::set_pair_parallel, model/esmstereo.h); the disparity must be the
-// serial one bit for bit, and the pairing must not be used where the
-// Model documents that it is not.
+// serial one bit for bit (float32 and bf16), and the pairing must not be
+// used where the Model documents that it is not.
 TEST_CASE("model: the paired feature branches give the serial result bit for bit, all six variants") {
   const int threads_before = esm::num_threads();
   esm::set_num_threads(2);
@@ -426,7 +426,24 @@ TEST_CASE("model: the paired feature branches give the serial result bit for bit
       CHECK(paired.values == serial.values);
     }
   }
-  // Not paired: stages kept, profiled, one thread, bf16.
+  // bf16 pairs too: the first paired run packs the bf16 weights of the
+  // layers both branches share (the backbone, the stems) from two threads
+  // at once (ConvLayer::bf16_weights publishes them atomically).
+  for (const Variant6& v : kVariants) {
+    const std::string tag = v.tag;
+    CAPTURE(tag);
+    Model mb = Model::synthetic(config_of(v), 2024);
+    mb.set_precision(esm::ops::Precision::BF16);
+    mb.set_pair_parallel(true);
+    const esm::Disparity first = mb.infer(l, r);
+#if defined(_OPENMP)
+    CHECK(mb.last_run_paired());
+#endif
+    mb.set_pair_parallel(false);
+    CHECK(mb.infer(l, r).values == first.values);
+    CHECK_FALSE(mb.last_run_paired());
+  }
+  // Not paired: stages kept, profiled, one thread.
   Model m = Model::synthetic(esm::model_config_from_name("S-gwc"), 2024);
   m.set_pair_parallel(true);
   const esm::Disparity paired = m.infer(l, r);
@@ -441,10 +458,6 @@ TEST_CASE("model: the paired feature branches give the serial result bit for bit
   m.set_profiler(nullptr);
   esm::set_num_threads(1);
   CHECK(m.infer(l, r).values == paired.values);
-  CHECK_FALSE(m.last_run_paired());
-  esm::set_num_threads(2);
-  m.set_precision(esm::ops::Precision::BF16);
-  (void)m.infer(l, r);
   CHECK_FALSE(m.last_run_paired());
   esm::set_num_threads(threads_before);
 }

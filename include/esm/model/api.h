@@ -279,14 +279,16 @@ class Model {
   // feature branches (backbone, FeatUp, stems, matching features: about two
   // thirds of an S run) run side by side, one thread each, the right one in
   // a second arena, instead of one after the other with every op split over
-  // both threads (model/esmstereo.h). Same result bit for bit. Measured at
-  // 384x1248 (bench/RESULTS.md): S-gwc 14-19% and M-gwc 3-15% faster by
-  // median on a noisy 2-core machine, but the second arena holds
-  // the right branch's peak for the whole run (S-gwc +24 MiB, M +25 MiB,
-  // L +41 MiB; esm-depth S-gwc then needs ~109 MB instead of ~99 MB), so it
-  // is off by default; ESM_PAIR_PARALLEL=1 (on, yes) turns the default on.
-  // Not used while stages are kept, a profiler or conv trace is set, in
-  // bf16, or when called from inside a parallel region. Not synchronised.
+  // both threads (model/esmstereo.h). Same result bit for bit, in float32
+  // and bf16. Measured at 384x1248 (bench/RESULTS.md, a noisy 2-core
+  // machine): S-gwc 14-19% and M-gwc 3-15% faster by median with passive
+  // waiting, S-gwc ~8% with the tools' bounded spin. But the second arena
+  // holds the right branch's peak for the whole run (S-gwc +24 MiB, M +25
+  // MiB, L +41 MiB; esm-depth S-gwc at KITTI size 98-101 MB instead of
+  // 88 MB, at issue #4's 100 MB budget), so it is off by default;
+  // ESM_PAIR_PARALLEL=1 (on, yes) turns the default on. Not used while
+  // stages are kept, a profiler or conv trace is set, or when called from
+  // inside a parallel region. Not synchronised.
   void set_pair_parallel(bool on) { state().pair_parallel = on; }
   bool pair_parallel() const { return state().pair_parallel; }
   // Whether the last run did run its two feature branches side by side.

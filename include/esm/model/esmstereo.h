@@ -63,11 +63,10 @@ class EsmStereoNet {
   // threads and a pair arena (Model::set_pair_parallel) each runs on its own
   // thread, the right one in ctx.pair_arena, which beats splitting every op
   // of both over two threads (docs/usage.md, "Threads"). Not while stages
-  // are kept, timed or traced (those sinks are one thread's), nor in bf16 (a
-  // conv packs its bf16 weights on its first run).
+  // are kept, timed or traced (those sinks are one thread's).
   static bool pairs(const RunContext& ctx) {
     return ctx.pair_arena != nullptr && !ctx.keeping() && ctx.profiler == nullptr && !in_parallel() &&
-           num_threads() == 2 && ops::precision() == ops::Precision::FP32 && !ops::conv_trace_on();
+           num_threads() == 2 && !ops::conv_trace_on();
   }
 
   // left, right: [1, 3, H, W], normalised and padded. Taken by value: a

@@ -117,15 +117,24 @@ struct ConvLayer {
   // The weights in bf16, packed for the bf16 kernels (ops/simd/bf16_conv.h):
   // made on the first run under Precision::BF16 of a conv that can use them
   // (conv2d/conv3d, groups 1, enough channels), then reused; copies of the
-  // layer share them. Not made at all while the precision is FP32.
+  // layer share them. Not made at all while the precision is FP32. Safe
+  // when two threads run the layer at once (the paired feature branches
+  // share the backbone): the pointer is read and published atomically, and
+  // a thread that loses the race drops its own packing.
   mutable std::shared_ptr<const ops::simd::Bf16Weights> bf16_packed;
   const ops::simd::Bf16Weights* bf16_weights() const {
     if (ops::precision() != ops::Precision::BF16) return nullptr;
     if ((kind != ConvKind::Conv2d && kind != ConvKind::Conv3d) || geom.groups != 1) return nullptr;
     const int64_t cout = weight.dim(0), cin = weight.dim(1), taps = weight.numel() / (cout * cin);
     if (!ops::bf16_conv_worthwhile(cin, cout, taps)) return nullptr;
-    if (!bf16_packed) bf16_packed = ops::simd::pack_bf16_weights(weight.data<float>(), cout, cin, taps);
-    return bf16_packed.get();
+    std::shared_ptr<const ops::simd::Bf16Weights> have = std::atomic_load(&bf16_packed);
+    if (!have) {
+      std::shared_ptr<const ops::simd::Bf16Weights> fresh =
+          ops::simd::pack_bf16_weights(weight.data<float>(), cout, cin, taps);
+      // On failure `have` becomes the other thread's packing.
+      if (std::atomic_compare_exchange_strong(&bf16_packed, &have, fresh)) have = fresh;
+    }
+    return have.get();  // stays valid: bf16_packed keeps it and is never reset
   }
 
   // y = act(conv(x) + bias), y preallocated with the output shape. Under
