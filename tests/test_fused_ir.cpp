@@ -33,6 +33,7 @@ struct IRCase {
   bool project, residual;
   Activation act;
   int64_t band_floats;  // simd::pw_dw_fused's band budget (small: many bands)
+  bool expand = true;   // false: a depthwise-separable block (dw + pw, mid == cin)
 };
 
 struct IRData {
@@ -56,8 +57,11 @@ Tensor unfused(const IRCase& c, const IRData& d, ops::PathPolicy policy) {
   ops::ScopedPathPolicy sp(policy);
   ops::Conv2dParams pa;
   pa.act = c.act;
-  Tensor h = Tensor::zeros(ops::conv2d_output_shape(d.x.shape(), d.wa.shape(), pa));
-  ops::conv2d(d.x, d.wa, &d.ba, h, pa);
+  Tensor h = d.x;
+  if (c.expand) {
+    h = Tensor::zeros(ops::conv2d_output_shape(d.x.shape(), d.wa.shape(), pa));
+    ops::conv2d(d.x, d.wa, &d.ba, h, pa);
+  }
   ops::Conv2dParams pb;
   pb.stride_h = pb.stride_w = int(c.s);
   pb.pad_h = pb.pad_w = int(c.k / 2);
@@ -86,7 +90,8 @@ Tensor fused(const IRCase& c, const IRData& d) {
   pj.cout = c.cout;
   pj.residual = c.residual ? d.x.data<float>() : nullptr;
   pj.z = out.data<float>();
-  simd::pw_dw_fused(d.x.data<float>(), d.wa.data<float>(), d.ba.data<float>(), c.act, d.wb.data<float>(),
+  simd::pw_dw_fused(d.x.data<float>(), c.expand ? d.wa.data<float>() : nullptr, d.ba.data<float>(), c.act,
+                    d.wb.data<float>(),
                     d.bb.data<float>(), c.act, c.project ? nullptr : out.data<float>(), g, c.project ? &pj : nullptr,
                     c.band_floats);
   return out;
@@ -95,7 +100,8 @@ Tensor fused(const IRCase& c, const IRData& d) {
 std::string name_of(const IRCase& c) {
   return "cin " + std::to_string(c.cin) + " mid " + std::to_string(c.mid) + " cout " + std::to_string(c.cout) + " " +
          std::to_string(c.H) + "x" + std::to_string(c.W) + " k" + std::to_string(c.k) + " s" + std::to_string(c.s) +
-         (c.project ? " proj" : "") + (c.residual ? "+res" : "") + " band " + std::to_string(c.band_floats);
+         (c.project ? " proj" : "") + (c.residual ? "+res" : "") + (c.expand ? "" : " no-expand") + " band " +
+         std::to_string(c.band_floats);
 }
 
 std::vector<IRCase> cases() {
@@ -117,6 +123,12 @@ std::vector<IRCase> cases() {
       // the default band budget (one band per thread segment on small inputs)
       {16, 96, 24, 40, 130, 3, 2, true, false, r6, simd::kFusedBandFloats},
       {32, 192, 32, 30, 100, 3, 1, true, true, r6, simd::kFusedBandFloats},
+      // depthwise-separable blocks (no expansion: MobileNetV2's block0 and
+      // its shape scaled down; stride 2, a residual, odd sizes)
+      {32, 32, 16, 24, 78, 3, 1, true, false, r6, 1, false},
+      {32, 32, 16, 40, 130, 3, 1, true, false, r6, simd::kFusedBandFloats, false},
+      {16, 16, 16, 17, 50, 3, 1, true, true, r6, 16 * 50 * 3, false},
+      {12, 12, 20, 13, 29, 5, 2, true, false, si, 1, false},
   };
 }
 
@@ -190,9 +202,41 @@ TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
                        doctest::Contains("batch must be 1"), esm::Error);
 }
 
+TEST_CASE("fused depthwise-separable block: the op entry point and its errors") {
+  // MobileNetV2's block0 (32 -> 16 at 1/2), 32 x 160 x 416 floats: fusable.
+  const IRCase c{32, 32, 16, 160, 416, 3, 1, true, false, Activation::ReLU6, simd::kFusedBandFloats, false};
+  const IRData d = make_data(c, 11);
+  CHECK(ops::inverted_residual_fusable(d.x.shape(), c.cin, c.cout));
+  ops::FusedIRParams p;
+  p.act_dw = Activation::ReLU6;
+  Tensor out = Tensor::zeros(Shape{1, 16, 160, 416});
+  ops::reset_conv_path_counts();
+  ops::fused_depthwise_separable(d.x, d.wb, &d.bb, d.wc, &d.bc, nullptr, out, p);
+  CHECK(ops::last_conv_path(ops::ConvOp::Conv2d) == ops::ConvPath::FusedPwDw);
+  CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) == 1);
+  CHECK(bit_equal(out, unfused(c, d, ops::PathPolicy::ForceFast)));
+  ESM_CHECK_CLOSE(out, unfused(c, d, ops::PathPolicy::ForceReference), 1e-5, 1e-5, "fused ds vs reference");
+  // with a residual (16 -> 16)
+  const IRCase cr{16, 16, 16, 64, 100, 3, 1, true, true, Activation::ReLU6, simd::kFusedBandFloats, false};
+  const IRData dr = make_data(cr, 12);
+  Tensor outr = Tensor::zeros(Shape{1, 16, 64, 100});
+  ops::fused_depthwise_separable(dr.x, dr.wb, &dr.bb, dr.wc, &dr.bc, &dr.x, outr, p);
+  CHECK(bit_equal(outr, unfused(cr, dr, ops::PathPolicy::ForceFast)));
+  // bad shapes: clear errors
+  const Tensor wrong_dw = Tensor::zeros(Shape{31, 1, 3, 3});
+  CHECK_THROWS_WITH_AS(ops::fused_depthwise_separable(d.x, wrong_dw, &d.bb, d.wc, &d.bc, nullptr, out, p),
+                       doctest::Contains("w_dw has shape"), esm::Error);
+  const Tensor wrong_pw = Tensor::zeros(Shape{16, 31, 1, 1});
+  CHECK_THROWS_WITH_AS(ops::fused_depthwise_separable(d.x, d.wb, &d.bb, wrong_pw, &d.bc, nullptr, out, p),
+                       doctest::Contains("w_project has shape"), esm::Error);
+  Tensor wrong_out = Tensor::zeros(Shape{1, 16, 160, 415});
+  CHECK_THROWS_WITH_AS(ops::fused_depthwise_separable(d.x, d.wb, &d.bb, d.wc, &d.bc, nullptr, wrong_out, p),
+                       doctest::Contains("output has shape"), esm::Error);
+}
+
 // The fused blocks are in the backbones, which the gwc and nc variants of a
 // size share: S's MobileNetV2 (projection fused; at 352 x 256 its block1.0
-// expands to 2.2 Mi floats) and the EfficientNet-B2 of M and L (SE blocks:
+// expands to 2.2 Mi floats; at 704 x 384 block0 is fused too) and the EfficientNet-B2 of M and L (SE blocks:
 // expansion + depthwise fused, from 4 Mi floats: 704 x 256). Each model's
 // disparity must not change. (Sized for the ASan build of CI: ~4 min there.)
 TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
@@ -200,7 +244,9 @@ TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
     const char* name;
     int w, h;
   };
-  for (const Run& run : {Run{"S-gwc", 352, 256}, Run{"S-nc", 352, 256}, Run{"M-gwc", 704, 256}, Run{"L-nc", 704, 256}}) {
+  // S-gwc at 704 x 384: its block0 (depthwise-separable, 32 x 192 x 352 at
+  // 1/2) is fused too.
+  for (const Run& run : {Run{"S-gwc", 704, 384}, Run{"S-nc", 352, 256}, Run{"M-gwc", 704, 256}, Run{"L-nc", 704, 256}}) {
     CAPTURE(run.name);
     const esm::Image l = esm_test::stripe_image(run.w, run.h, 0), r = esm_test::stripe_image(run.w, run.h, 9);
     esm::Model m = esm::Model::synthetic(esm::model_config_from_name(run.name), 2024);

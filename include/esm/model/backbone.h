@@ -314,7 +314,7 @@ class Backbone {
     ConvLayer conv_b;  // DS: conv_pw; IR: conv_dw
     ConvLayer conv_c;  // IR only: conv_pwl (projection)
     bool has_se = false;
-    std::string fused_name_pw_dw, fused_name_all;  // profile names of the fused forms
+    std::string fused_name_pw_dw, fused_name_all, fused_name_dw_pw;  // profile names of the fused forms
     Tensor se_w_reduce, se_b_reduce, se_w_expand, se_b_expand;
   };
 
@@ -354,6 +354,7 @@ class Backbone {
     }
     b.fused_name_pw_dw = p + ".fused(conv_pw+conv_dw)";
     b.fused_name_all = p + ".fused(conv_pw+conv_dw+conv_pwl)";
+    b.fused_name_dw_pw = p + ".fused(conv_dw+conv_pw)";
     if (r.se_reduce) {
       const int64_t c = r.mid, red = r.se_reduce;
       b.has_se = true;
@@ -421,6 +422,27 @@ class Backbone {
     return out;
   }
 
+  // The fused form of a depthwise-separable block without SE (MobileNetV2's
+  // block0): dw + pw (+ residual) per band of rows. Returns an undefined
+  // tensor when the dispatcher says it does not apply.
+  static Tensor run_ds_fused(const Block& b, const Tensor& x, const RunContext& ctx) {
+    const Shape xs = x.shape();
+    if (b.has_se || !ops::inverted_residual_fusable(xs, xs.rank() == 4 ? xs[1] : 0, b.row.out)) return Tensor();
+    const Shape hs = b.conv_a.output_shape(xs);
+    Tensor out = ctx.alloc_uninit(b.conv_b.output_shape(hs));
+    ops::FusedIRParams fp;
+    fp.kernel = b.row.kernel, fp.stride = b.row.stride, fp.pad = b.row.kernel / 2;
+    fp.act_dw = b.conv_a.act;
+    fp.act_project = b.conv_b.act;
+    const bool skip = backbone_block_has_skip(b.row);
+    int64_t macs = 0;
+    if (ctx.profiler) macs = b.conv_a.macs(xs) + b.conv_b.macs(hs);
+    Profiler::Scope t(ctx.profiler, b.fused_name_dw_pw, false, macs);
+    ops::fused_depthwise_separable(x, b.conv_a.weight, &b.conv_a.bias, b.conv_b.weight, &b.conv_b.bias,
+                                   skip ? &x : nullptr, out, fp);
+    return out;
+  }
+
   // x by value: without a residual it dies after the first conv (the arena reuses it).
   static Tensor run_block(const Block& b, Tensor x, const RunContext& ctx) {
     const bool ir = b.row.type == BlockType::InvertedResidual;
@@ -428,6 +450,9 @@ class Backbone {
       Tensor f = run_block_fused(b, x, ctx);
       if (f.defined() && !b.has_se) return f;  // the whole block
       if (f.defined()) return finish_block(b, std::move(x), std::move(f), ctx);
+    } else {
+      Tensor f = run_ds_fused(b, x, ctx);
+      if (f.defined()) return f;  // the whole block
     }
     // DS: dw + BN + act; IR: pw + BN + act, then dw + BN + act
     Tensor h = ir ? expand_depthwise(b, x, ctx) : b.conv_a.forward(x, ctx);

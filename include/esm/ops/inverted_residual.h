@@ -59,18 +59,22 @@ inline bool inverted_residual_fusable(const Shape& x, int64_t mid, int64_t cout)
 // The fused block (see the header). `out` preallocated: [1, Cmid, OH, OW]
 // without w_project, [1, Cout, OH, OW] with it; `residual` (projection only)
 // has out's shape and must not alias it. Throws esm::Error on bad shapes.
-inline void fused_inverted_residual(const Tensor& x, const Tensor& w_expand, const Tensor* b_expand,
-                                    const Tensor& w_dw, const Tensor* b_dw, const Tensor* w_project,
-                                    const Tensor* b_project, const Tensor* residual, Tensor& out,
-                                    const FusedIRParams& p) {
-  const char* op = "fused_inverted_residual";
+namespace detail {
+
+// Both fused blocks: w_expand null is the depthwise-separable one (h = x).
+inline void fused_block(const char* op, const Tensor& x, const Tensor* w_expand, const Tensor* b_expand,
+                        const Tensor& w_dw, const Tensor* b_dw, const Tensor* w_project, const Tensor* b_project,
+                        const Tensor* residual, Tensor& out, const FusedIRParams& p) {
   require_f32(x, 4, op, "x");
-  require_f32(w_expand, 4, op, "w_expand");
+  if (w_expand) require_f32(*w_expand, 4, op, "w_expand");
   require_f32(w_dw, 4, op, "w_dw");
   ESM_REQUIRE(x.dim(0) == 1, ErrorCode::ShapeMismatch, op, ": batch must be 1, got x ", x.shape().str());
-  const int64_t cin = x.dim(1), H = x.dim(2), W = x.dim(3), mid = w_expand.dim(0);
-  ESM_REQUIRE(w_expand.shape() == Shape({mid, cin, 1, 1}), ErrorCode::ShapeMismatch, op, ": w_expand has shape ",
-              w_expand.shape().str(), ", expected [", mid, ", ", cin, ", 1, 1]");
+  const int64_t cin = x.dim(1), H = x.dim(2), W = x.dim(3), mid = w_expand ? w_expand->dim(0) : cin;
+  if (w_expand)
+    ESM_REQUIRE(w_expand->shape() == Shape({mid, cin, 1, 1}), ErrorCode::ShapeMismatch, op, ": w_expand has shape ",
+                w_expand->shape().str(), ", expected [", mid, ", ", cin, ", 1, 1]");
+  else
+    ESM_REQUIRE(b_expand == nullptr, ErrorCode::InvalidArgument, op, ": an expansion bias needs w_expand");
   ESM_REQUIRE(p.kernel >= 1 && p.kernel <= 7 && p.stride >= 1 && p.pad >= 0, ErrorCode::InvalidArgument, op,
               ": depthwise kernel ", p.kernel, " stride ", p.stride, " pad ", p.pad, " unsupported (kernel 1..7)");
   ESM_REQUIRE(w_dw.shape() == Shape({mid, 1, p.kernel, p.kernel}), ErrorCode::ShapeMismatch, op, ": w_dw has shape ",
@@ -114,7 +118,8 @@ inline void fused_inverted_residual(const Tensor& x, const Tensor& w_expand, con
     pj.residual = residual ? residual->data<float>() : nullptr;
     pj.z = out.data<float>();
   }
-  simd::pw_dw_fused(x.data<float>(), w_expand.data<float>(), b_expand ? b_expand->data<float>() : nullptr,
+  simd::pw_dw_fused(x.data<float>(), w_expand ? w_expand->data<float>() : nullptr,
+                    b_expand ? b_expand->data<float>() : nullptr,
                     p.act_expand, w_dw.data<float>(), b_dw ? b_dw->data<float>() : nullptr, p.act_dw,
                     w_project ? nullptr : out.data<float>(), g, w_project ? &pj : nullptr);
   detail::thread_last_paths()[int(ConvOp::Conv2d)] = ConvPath::FusedPwDw;
@@ -126,15 +131,37 @@ inline void fused_inverted_residual(const Tensor& x, const Tensor& w_expand, con
     info.op = ConvOp::Conv2d;
     info.path = ConvPath::FusedPwDw;
     info.x = x.shape();
-    info.w = w_expand.shape();
+    info.w = w_expand ? w_expand->shape() : w_dw.shape();
     info.y = oshape;
     info.stride[1] = info.stride[2] = int(p.stride);
     info.pad[1] = info.pad[2] = int(p.pad);
     info.act = w_project ? p.act_project : p.act_dw;
     info.has_bias = b_expand != nullptr;
-    info.macs = mid * H * W * cin + mid * OH * OW * p.kernel * p.kernel + (w_project ? cout * OH * OW * mid : 0);
+    info.macs = (w_expand ? mid * H * W * cin : 0) + mid * OH * OW * p.kernel * p.kernel +
+                (w_project ? cout * OH * OW * mid : 0);
     trace(detail::dispatch_state().trace_user.load(), info);
   }
+}
+
+}  // namespace detail
+
+inline void fused_inverted_residual(const Tensor& x, const Tensor& w_expand, const Tensor* b_expand,
+                                    const Tensor& w_dw, const Tensor* b_dw, const Tensor* w_project,
+                                    const Tensor* b_project, const Tensor* residual, Tensor& out,
+                                    const FusedIRParams& p) {
+  detail::fused_block("fused_inverted_residual", x, &w_expand, b_expand, w_dw, b_dw, w_project, b_project, residual,
+                      out, p);
+}
+
+// A depthwise-separable block fused the same way: z = act_c(pw_c(act_b(dw(x))))
+// (+ residual), x: [1, C, H, W], w_dw [C, 1, k, k], w_project [Cout, C, 1, 1];
+// p.act_expand is unused. The depthwise output (MobileNetV2's block0 at 1/2:
+// 32 x 192 x 624 floats at KITTI size, 15 MB) is never whole.
+inline void fused_depthwise_separable(const Tensor& x, const Tensor& w_dw, const Tensor* b_dw,
+                                      const Tensor& w_project, const Tensor* b_project, const Tensor* residual,
+                                      Tensor& out, const FusedIRParams& p) {
+  detail::fused_block("fused_depthwise_separable", x, nullptr, nullptr, w_dw, b_dw, &w_project, b_project, residual,
+                      out, p);
 }
 
 }  // namespace ops

@@ -18,6 +18,9 @@
 // Only the band buffers (a few hundred KB per thread) are touched between
 // the reads of x and the writes of y / z.
 //
+// Without the expansion (wa null) the same loop runs a depthwise-separable
+// block, dw + pw (+ residual), the depthwise conv reading x's rows directly.
+//
 // Same arithmetic per element as the unfused fast paths (conv_pointwise,
 // conv_depthwise2d, add_inplace): every output is the same sequence of float
 // operations, so results are bit-identical to them (tests/test_fused_ir.cpp).
@@ -79,8 +82,9 @@ inline void fused_gemm_run(const float* A, int64_t M, int64_t K, const float* X,
 
 // y = act_b(dw(act_a(pw_a(x)))) and, with proj, z = act_c(pw_c(y)) (+ r);
 // y is then not written (may be null). Weights as PyTorch stores them:
-// wa [mid, cin, 1, 1], wb [mid, 1, k, k]. Shapes are the caller's to check
-// (ops/inverted_residual.h).
+// wa [mid, cin, 1, 1], wb [mid, 1, k, k]. wa null: no expansion, h = x
+// (a depthwise-separable block, dw + pw; mid must equal cin, ba and acta
+// are unused). Shapes are the caller's to check (ops/inverted_residual.h).
 inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activation acta, const float* wb,
                         const float* bb, Activation actb, float* y, const PwDwGeom& g,
                         const PwProjection* proj = nullptr, int64_t band_floats = kFusedBandFloats) {
@@ -91,11 +95,14 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
   const int64_t per_row = std::max<int64_t>(1, mid * W);
   const int64_t B = std::max<int64_t>(1, std::min<int64_t>(OH, (band_floats / per_row - k) / s + 1));
   const int64_t cap = (B - 1) * s + k;  // rows the expanded band buffer holds
+  const bool expand = wa != nullptr;
   // Weight panels, packed once by the calling thread.
-  const int64_t pa = packed_weights_size(mid, g.cin);
-  float* Aa = detail::scratch_weights().get(static_cast<std::size_t>(pa));
-  for (int64_t p = 0; p < ceil_div(mid, kMR); ++p)
-    pack_panel(Aa, mid, g.cin, p, [&](int64_t m, int64_t kk) { return wa[m * g.cin + kk]; });
+  float* Aa = nullptr;
+  if (expand) {
+    Aa = detail::scratch_weights().get(static_cast<std::size_t>(packed_weights_size(mid, g.cin)));
+    for (int64_t p = 0; p < ceil_div(mid, kMR); ++p)
+      pack_panel(Aa, mid, g.cin, p, [&](int64_t m, int64_t kk) { return wa[m * g.cin + kk]; });
+  }
   float* Ac = nullptr;
   if (proj) {
     Ac = detail::fused_packed_b().get(static_cast<std::size_t>(packed_weights_size(proj->cout, mid)));
@@ -115,14 +122,14 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
   // call (with a dynamic schedule the thread that gets the larger run varies,
   // and its buffers grew on a later call: test_memory).
   const int64_t nseg = std::min<int64_t>(OH, int64_t(std::max(nt, 1)));
-  const double work = double(mid) * double(OH * OW) * double(g.cin + ntap + (proj ? proj->cout : 0));
+  const double work = double(mid) * double(OH * OW) * double((expand ? g.cin : 0) + ntap + (proj ? proj->cout : 0));
   (void)work;
 #if defined(_OPENMP)
 #pragma omp parallel if (nt > 1 && work >= kParallelMinMacs)
 #endif
   {
     thread_local Scratch t_h, t_p, t_d;
-    float* hb = t_h.get(static_cast<std::size_t>(mid * cap * W));
+    float* hb = expand ? t_h.get(static_cast<std::size_t>(mid * cap * W)) : nullptr;
     float* pb = t_p.get(static_cast<std::size_t>(plane_max + slack));
     float* db = proj ? t_d.get(static_cast<std::size_t>(mid * B * OW)) : nullptr;
     int64_t toff[64];
@@ -138,7 +145,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         const int64_t lo = std::max<int64_t>(0, o0 * s - pad), hi = std::min<int64_t>(H, (o1 - 1) * s - pad + k);
         // Rows the previous band made: moved to the front of each channel.
         int64_t new_lo = lo;
-        if (have_hi > have_lo && lo >= have_lo && lo < have_hi) {
+        if (expand && have_hi > have_lo && lo >= have_lo && lo < have_hi) {
           const int64_t keep = std::min(hi, have_hi) - lo;
           if (lo > have_lo)
             for (int64_t c = 0; c < mid; ++c)
@@ -146,7 +153,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
                            sizeof(float) * static_cast<std::size_t>(keep * W));
           new_lo = lo + keep;
         }
-        if (hi > new_lo)
+        if (expand && hi > new_lo)
           detail::fused_gemm_run(Aa, mid, g.cin, x + new_lo * W, g.cin * HW - new_lo * W, HW, (hi - new_lo) * W, ba,
                                  acta, hb, cap * W, (new_lo - lo) * W);
         have_lo = lo, have_hi = std::max(hi, lo);
@@ -161,7 +168,8 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         const int64_t plane = b.plane();
         std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
         for (int64_t c = 0; c < mid; ++c) {
-          fill_phase_rows(hb + c * cap * W, b, pb, 0, b.rows_per_channel());
+          // Rows [lo, hi) of channel c: the expanded band, or x itself.
+          fill_phase_rows(expand ? hb + c * cap * W : x + c * HW + lo * W, b, pb, 0, b.rows_per_channel());
           float* dst = proj ? db + c * n_out * OW : y + (c * OH + o0) * OW;
           detail::DwChannel ch{pb, toff, wb + c * ntap, ntap, bb ? bb[c] : 0.0f, dst, n_out, OW, Lc2};
           with_activation(actb, ch);
