@@ -432,9 +432,7 @@ int main(int argc, char** argv) {
       std::fclose(f);
     }
     const char* wp = std::getenv("OMP_WAIT_POLICY");
-    const char* sc = std::getenv("GOMP_SPINCOUNT");
-    std::printf("load average %.2f (1 min), OMP_WAIT_POLICY=%s, GOMP_SPINCOUNT=%s%s\n", l1, wp ? wp : "(unset)",
-                sc ? sc : "(unset)",
+    std::printf("load average %.2f (1 min), %s%s\n", l1, esm_cli::omp_wait_summary().c_str(),
                 l1 > 1.5 && !(wp && (wp[0] == 'p' || wp[0] == 'P'))
                     ? "  [busy machine: OMP_WAIT_POLICY=passive keeps idle threads off the shared cores]"
                     : "");

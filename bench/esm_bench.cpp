@@ -230,8 +230,8 @@ class Net {
 #if defined(ESM_HAVE_CUDA)
     if (gpu_) return esm_cli::cuda_description(*gpu_);
 #endif
-    return esm::str_cat("cpu, threads ", threads, " (OpenMP max ", esm::num_threads(), "), precision ",
-                        esm::ops::precision_name(cpu_->precision()),
+    return esm::str_cat("cpu, threads ", threads, " (OpenMP max ", esm::num_threads(), "; ",
+                        esm_cli::omp_wait_summary(), "), precision ", esm::ops::precision_name(cpu_->precision()),
                         cpu_->precision() == esm::ops::Precision::BF16
                             ? esm::str_cat(" (", esm::ops::simd::bf16_kernel_name(esm::ops::simd::best_bf16_kernel()), ")")
                             : std::string());

@@ -462,8 +462,8 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
 }
 
 void print_profile(const esm::Profiler& prof, const Net& m, int w, int h, double infer_ms_per_run) {
-  std::printf("\nprofile: ESMStereo %s, %dx%d input, %d thread(s), %d run(s); times per run\n",
-              m.config().name().c_str(), w, h, esm::num_threads(), prof.runs());
+  std::printf("\nprofile: ESMStereo %s, %dx%d input, %d thread(s) (%s), %d run(s); times per run\n",
+              m.config().name().c_str(), w, h, esm::num_threads(), esm_cli::omp_wait_summary().c_str(), prof.runs());
   if (prof.runs() == 1) std::printf("(a single run includes one-time buffer allocation)\n");
   std::fputs(prof.table(infer_ms_per_run).c_str(), stdout);
 }

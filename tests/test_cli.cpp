@@ -380,6 +380,29 @@ TEST_CASE("esm-depth: --version and --help") {
     CHECK_MESSAGE(h.out.find(flag) != std::string::npos, flag);
 }
 
+// The tools bound OpenMP's idle spin themselves (examples/common/cli.h,
+// ensure_bounded_omp_wait): with none of the three variables set they
+// re-execute with GOMP_SPINCOUNT=5000 and KMP_BLOCKTIME=0; a variable the
+// user set is kept and nothing is added. --profile's header reports them.
+TEST_CASE("esm-depth: the OpenMP wait settings, bounded by default, the user's kept") {
+  const Fixture& f = fixture();
+  const std::string o = f.out_dir("omp_wait");
+  const std::string clean = "env -u OMP_WAIT_POLICY -u GOMP_SPINCOUNT -u KMP_BLOCKTIME -u ESM_REEXECED";
+  const Run d = run(f.depth_cmd("--out-pfm " + q(o + "/a.pfm") + " --threads 2 --profile"), clean);
+  INFO("stdout: " << d.out << "\nstderr: " << d.err);
+  REQUIRE(d.code == 0);
+  CHECK(d.out.find("OMP_WAIT_POLICY=(unset) GOMP_SPINCOUNT=5000 KMP_BLOCKTIME=0") != std::string::npos);
+  const Run p = run(f.depth_cmd("--out-pfm " + q(o + "/b.pfm") + " --threads 2 --profile"),
+                    clean + " OMP_WAIT_POLICY=PASSIVE");
+  INFO("stdout: " << p.out << "\nstderr: " << p.err);
+  REQUIRE(p.code == 0);
+  CHECK(p.out.find("OMP_WAIT_POLICY=PASSIVE GOMP_SPINCOUNT=(unset) KMP_BLOCKTIME=(unset)") != std::string::npos);
+  const Run s = run(f.depth_cmd("--out-pfm " + q(o + "/c.pfm") + " --threads 2 --profile"),
+                    clean + " GOMP_SPINCOUNT=100");
+  REQUIRE(s.code == 0);
+  CHECK(s.out.find("OMP_WAIT_POLICY=(unset) GOMP_SPINCOUNT=100 KMP_BLOCKTIME=(unset)") != std::string::npos);
+}
+
 TEST_CASE("esm-depth: every output on a 96x64 pair, well-formed, depth formula") {
   const Fixture& f = fixture();
   const std::string o = f.out_dir("all");

@@ -56,6 +56,18 @@ inline void ensure_bounded_omp_wait(char** argv) {
 #endif
 }
 
+// The OpenMP idle-wait settings this process runs with, for the tools'
+// headers: "OMP_WAIT_POLICY=(unset) GOMP_SPINCOUNT=5000 KMP_BLOCKTIME=0".
+inline std::string omp_wait_summary() {
+  std::string out;
+  for (const char* v : {"OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME"}) {
+    const char* e = std::getenv(v);
+    if (!out.empty()) out += ' ';
+    out += std::string(v) + "=" + (e ? e : "(unset)");
+  }
+  return out;
+}
+
 class Args {
  public:
   // `flags`: flags that take a value; `switches`: flags without one.
