@@ -226,6 +226,10 @@ TEST_CASE("fast conv2d: dense and grouped convs match the reference") {
       expect(c2("3x3 136->64 12x20 (conv)", 1, 136, 64, 12, 20, 3, 3, {1, 1}, {1, 1}, 1, GE, false), G),
       expect(c2("3x3 16->16 N=2 31x9", 2, 16, 16, 31, 9, 3, 3, {1, 1}, {1, 1}, 1, GE), G),
       expect(c2("3x3 16->1 (tail) 17x45", 1, 16, 1, 17, 45, 3, 3, {1, 1}, {1, 1}, 1, A0), G),
+      // one output channel: the direct tap loop inside the gemm path
+      expect(c2("3x3 8->1 N=2 s2 gelu 21x67", 2, 8, 1, 21, 67, 3, 3, {2, 2}, {1, 1}, 1, GE), G),
+      expect(c2("3x3 5->1 dil2 p2 bias 9x80", 1, 5, 1, 9, 80, 3, 3, {1, 1}, {2, 2}, 1, SI, true, {2, 2}), G),
+      expect(c2("5x5 2->1 p1 W=3", 1, 2, 1, 6, 3, 5, 5, {1, 1}, {1, 1}, 1, A0), G),
       expect(c2("3x3 1->32 s2 (refinement conv1.0) 19x41", 1, 1, 32, 19, 41, 3, 3, {2, 2}, {1, 1}, 1, GE, false), G),
       expect(c2("3x3 32->20 s1 W=1", 1, 32, 20, 7, 1, 3, 3, {1, 1}, {1, 1}, 1, A0), G),
       expect(c2("3x3 12->13 H=1 W=70", 1, 12, 13, 1, 70, 3, 3, {1, 1}, {1, 1}, 1, SI), G),
@@ -379,6 +383,9 @@ TEST_CASE("fast conv: chunked phase buffer (bounded scratch) gives the same resu
       c3("3d dil2 pad(2,1,1)", 1, 2, 3, {10, 6, 9}, 3, {1, 1, 1}, {2, 1, 1}, 1, Activation::None, true, {2, 1, 1}),
       c2("2d s1 p1", 1, 5, 7, 23, 17, 3, 3, {1, 1}, {1, 1}, 1, Activation::SiLU),
       c2("2d s2 5x5 p2 g2", 2, 6, 4, 21, 19, 5, 5, {2, 2}, {2, 2}, 2),
+      c2("2d one output channel s1", 2, 7, 1, 23, 37, 3, 3, {1, 1}, {1, 1}, 1, Activation::ReLU6),
+      c2("2d one output channel s2", 1, 3, 1, 22, 41, 3, 3, {2, 2}, {1, 1}, 1),
+      c3("3d one output channel", 2, 4, 1, {9, 7, 13}, 3, {1, 1, 1}, {1, 1, 1}, 1, Activation::GELU),
   };
   for (const Case& c : cases) {
     CAPTURE(c.name);

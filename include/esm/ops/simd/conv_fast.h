@@ -271,6 +271,13 @@ inline void phase_tap_offsets(const int64_t (&k)[3], const int64_t (&dil)[3], co
 }
 
 // Any forward convolution, on the phase-split padded copy of x.
+namespace detail {
+// One output channel: the depthwise kernel's tap loop (defined below, after DwChannel).
+inline void conv_one_output_channel(const float* x, const float* w, const float* bias, float* y,
+                                    const ::esm::ops::detail::ConvGeom& g, Activation act, const PhaseBuffer& b,
+                                    float* buf, int64_t nfill, const PhaseChunks& pc, int64_t o0, int64_t n_out);
+}  // namespace detail
+
 inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
                               const ::esm::ops::detail::ConvGeom& g, Activation act,
                               int64_t max_buffer_floats = kMaxPhaseBufferFloats) {
@@ -290,6 +297,11 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     const int64_t slack = kNR + b.Lc[2] + 64;
     float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
     std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+    const int64_t nfill = planes * b.rows_per_channel();
+    if (cout_g == 1 && G == 1) {
+      detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, nfill, pc, o0, n_out);
+      continue;
+    }
     GemmConv& c = GemmConv::workspace(1);  // this thread's, reused: no allocation in steady state
     c.N = g.n, c.G = G, c.cout_g = cout_g;
     c.X = buf;
@@ -314,7 +326,6 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     if (cd == 0) ph.UD = n_out, ph.rd = o0;
     else ph.UH = n_out, ph.rh = o0;
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
-    const int64_t nfill = planes * b.rows_per_channel();
     const int64_t npack = o0 == 0 ? G * panels : 0;
     run_gemm_conv(c, nfill + npack, [&](int64_t i) {
       if (i < nfill) {
@@ -523,6 +534,55 @@ struct DwChannel {
     }
   }
 };
+
+}  // namespace detail
+
+namespace detail {
+
+// One output channel (the refinements' last convs, 8 or 16 -> 1 at full
+// resolution): the GEMM would fill one of its kMR rows, so this runs the
+// depthwise kernel's tap loop over all Cin x KK taps instead, one output
+// row per task, on the chunk's phase buffer `buf` (filled here first).
+// w: [1, Cin, KK] (tap k = ci * KK + t, the GEMM's order).
+inline void conv_one_output_channel(const float* x, const float* w, const float* bias, float* y,
+                                    const ::esm::ops::detail::ConvGeom& g, Activation act, const PhaseBuffer& b,
+                                    float* buf, int64_t nfill, const PhaseChunks& pc, int64_t o0, int64_t n_out) {
+  const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = g.cin * KK, plane = b.plane();
+  thread_local std::vector<int64_t> tl_toff;  // kept between calls: no allocation in steady state
+  std::vector<int64_t>& toff = tl_toff;
+  toff.resize(static_cast<std::size_t>(K));
+  phase_tap_offsets(g.k, g.dil, b, toff.data());  // channel 0; channel ci is ci * plane further
+  for (int64_t ci = 1; ci < g.cin; ++ci)
+    for (int64_t t = 0; t < KK; ++t) toff[static_cast<std::size_t>(ci * KK + t)] = ci * plane + toff[static_cast<std::size_t>(t)];
+  // Output slices and rows of this chunk (3-d: a run of depth slices, 2-d: of rows).
+  const int64_t UD = pc.cd == 0 ? n_out : g.out[0], UH = pc.cd == 0 ? g.out[1] : n_out, OW = g.out[2];
+  const int64_t rd = pc.cd == 0 ? o0 : 0, rh = pc.cd == 0 ? 0 : o0;
+  const int64_t slice = b.Lc[1] * b.Lc[2], row = b.Lc[2], ldy = g.out[0] * g.out[1] * g.out[2];
+  const int64_t rows = g.n * UD * UH;
+  const float b0 = bias ? bias[0] : 0.0f;
+  const double work = double(rows) * double(OW) * double(K);
+  const bool parallel = work >= kParallelMinMacs && num_threads() > 1 && !in_parallel();
+  (void)parallel;
+#if defined(_OPENMP)
+#pragma omp parallel if (parallel)
+#endif
+  {
+#if defined(_OPENMP)
+#pragma omp for schedule(static)
+#endif
+    for (int64_t i = 0; i < nfill; ++i) fill_phase_rows(x, b, buf, i, i + 1);
+#if defined(_OPENMP)
+#pragma omp for schedule(static) nowait  // the region's end is the barrier
+#endif
+    for (int64_t r = 0; r < rows; ++r) {
+      const int64_t n = r / (UD * UH), ud = (r / UH) % UD, uh = r % UH;
+      const float* base = buf + n * g.cin * plane + ud * slice + uh * row;
+      float* yr = y + n * ldy + ((rd + ud) * g.out[1] + rh + uh) * OW;
+      DwChannel ch{base, toff.data(), w, K, b0, yr, 1, OW, row};
+      with_activation(act, ch);
+    }
+  }
+}
 
 }  // namespace detail
 
