@@ -437,9 +437,8 @@ inline void conv_forward_bf16(const float* x, const Bf16Weights& W, const float*
     phase_tap_offsets(g.k, g.dil, b, tapoff.data());
     uint32_t* buf = reinterpret_cast<uint32_t*>(
         detail::scratch_bf16_input().get(static_cast<std::size_t>(g.n * CP * planeB)));
-    // Output grid of this chunk.
-    const int64_t UD = cd == 0 ? n_out : OD, UH = cd == 1 ? n_out : OH, UW = OW;
-    const int64_t rd = cd == 0 ? o0 : 0, rh = cd == 1 ? o0 : 0;
+    const ChunkGrid cg = chunk_grid(g, cd, o0, n_out);  // output grid of this chunk
+    const int64_t UD = cg.UD, UH = cg.UH, UW = cg.UW, rd = cg.rd, rh = cg.rh;
     const int64_t slice = b.Lc[1] * b.Lc[2], row = b.Lc[2];
     const int64_t qlen = (UH - 1) * row + UW;
     const int64_t qblocks = ceil_div(qlen, 32);

@@ -271,6 +271,29 @@ inline void phase_tap_offsets(const int64_t (&k)[3], const int64_t (&dil)[3], co
 }
 
 // Any forward convolution, on the phase-split padded copy of x.
+// Offsets of every (channel, tap) of the phase buffer b, k = ci * KK + t
+// (the GEMM's reduction order): channel ci is ci * plane further than 0.
+inline void channel_tap_offsets(const ::esm::ops::detail::ConvGeom& g, const PhaseBuffer& b, int64_t cin,
+                                int64_t* off) {
+  const int64_t KK = g.k[0] * g.k[1] * g.k[2], plane = b.plane();
+  phase_tap_offsets(g.k, g.dil, b, off);
+  for (int64_t ci = 1; ci < cin; ++ci)
+    for (int64_t t = 0; t < KK; ++t) off[ci * KK + t] = ci * plane + off[t];
+}
+
+// The outputs a phase-split chunk computes: [o0, o0 + n_out) along pc.cd
+// (3-d: depth slices, 2-d: rows), the whole extent along the other dims.
+struct ChunkGrid {
+  int64_t UD = 1, UH = 1, UW = 1;  // output grid of the chunk
+  int64_t rd = 0, rh = 0;          // its first depth slice / row
+};
+inline ChunkGrid chunk_grid(const ::esm::ops::detail::ConvGeom& g, int cd, int64_t o0, int64_t n_out) {
+  ChunkGrid c;
+  c.UD = cd == 0 ? n_out : g.out[0], c.UH = cd == 0 ? g.out[1] : n_out, c.UW = g.out[2];
+  c.rd = cd == 0 ? o0 : 0, c.rh = cd == 0 ? 0 : o0;
+  return c;
+}
+
 namespace detail {
 // One output channel: the depthwise kernel's tap loop (defined below, after DwChannel).
 inline void conv_one_output_channel(const float* x, const float* w, const float* bias, float* y,
@@ -316,15 +339,12 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
     GemmPhase& ph = c.add_phase();
     ph.K = K;
     ph.koff.resize(static_cast<std::size_t>(K));
-    int64_t* koff = ph.koff.data();
-    phase_tap_offsets(g.k, g.dil, b, koff);  // channel 0; channel ci is ci * plane further
-    for (int64_t ci = 1; ci < cin_g; ++ci)
-      for (int64_t t = 0; t < KK; ++t) koff[ci * KK + t] = ci * plane + koff[t];
+    channel_tap_offsets(g, b, cin_g, ph.koff.data());
     ph.A = Ap;
     ph.a_group_stride = gstride;
-    ph.UD = g.out[0], ph.UH = g.out[1], ph.UW = g.out[2];
-    if (cd == 0) ph.UD = n_out, ph.rd = o0;
-    else ph.UH = n_out, ph.rh = o0;
+    const ChunkGrid cg = chunk_grid(g, cd, o0, n_out);
+    ph.UD = cg.UD, ph.UH = cg.UH, ph.UW = cg.UW;
+    ph.rd = cg.rd, ph.rh = cg.rh;
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t npack = o0 == 0 ? G * panels : 0;
     run_gemm_conv(c, nfill + npack, [&](int64_t i) {
@@ -551,12 +571,9 @@ inline void conv_one_output_channel(const float* x, const float* w, const float*
   thread_local std::vector<int64_t> tl_toff;  // kept between calls: no allocation in steady state
   std::vector<int64_t>& toff = tl_toff;
   toff.resize(static_cast<std::size_t>(K));
-  phase_tap_offsets(g.k, g.dil, b, toff.data());  // channel 0; channel ci is ci * plane further
-  for (int64_t ci = 1; ci < g.cin; ++ci)
-    for (int64_t t = 0; t < KK; ++t) toff[static_cast<std::size_t>(ci * KK + t)] = ci * plane + toff[static_cast<std::size_t>(t)];
-  // Output slices and rows of this chunk (3-d: a run of depth slices, 2-d: of rows).
-  const int64_t UD = pc.cd == 0 ? n_out : g.out[0], UH = pc.cd == 0 ? g.out[1] : n_out, OW = g.out[2];
-  const int64_t rd = pc.cd == 0 ? o0 : 0, rh = pc.cd == 0 ? 0 : o0;
+  channel_tap_offsets(g, b, g.cin, toff.data());
+  const ChunkGrid cg = chunk_grid(g, pc.cd, o0, n_out);
+  const int64_t UD = cg.UD, UH = cg.UH, OW = cg.UW, rd = cg.rd, rh = cg.rh;
   const int64_t slice = b.Lc[1] * b.Lc[2], row = b.Lc[2], ldy = g.out[0] * g.out[1] * g.out[2];
   const int64_t rows = g.n * UD * UH;
   const float b0 = bias ? bias[0] : 0.0f;
