@@ -20,6 +20,7 @@
 #include <cmath>
 #include <cstring>
 #include <string>
+#include <thread>
 #include <vector>
 
 using esm::Activation;
@@ -438,6 +439,69 @@ TEST_CASE("fast paths: results do not depend on the thread count") {
     CHECK(identical(y1, y2));
   }
   esm::set_num_threads(saved);
+}
+
+TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8 MiB ones") {
+  // 16 x 132 x 259 padded floats (2.2 MB): one chunk for a team of two,
+  // three for one thread (ops/simd/conv_fast.h, phase_buffer_cap). Same bits
+  // either way, and the reference's result.
+  const int saved = esm::num_threads();
+  const Case c = c2("3x3 16->24 130x257", 1, 16, 24, 130, 257, 3, 3, {1, 1}, {1, 1}, 1, Activation::ReLU);
+  const Inputs in = make_inputs(c, 5);
+  Tensor want = Tensor::zeros(out_shape(c));
+  run_ref(c, in.x, in.w, &in.b, want);
+  esm::ops::detail::ConvGeom g;
+  g.n = 1, g.cin = 16, g.cout = 24, g.in[1] = 130, g.in[2] = 257, g.out[1] = 130, g.out[2] = 257;
+  g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
+  esm::ops::detail::ConvGeom g3 = g;  // a 3-d conv keeps the large chunks on one thread too
+  g3.in[0] = g3.out[0] = 4, g3.k[0] = 3, g3.pad[0] = 1;
+  const int64_t big = ops::simd::kMaxPhaseBufferFloats, small = ops::simd::kMaxPhaseBufferFloatsOneThread;
+  ops::ScopedPathPolicy force(PathPolicy::ForceFast);
+  esm::set_num_threads(1);
+  CHECK(ops::simd::phase_buffer_cap(g, big) == small);
+  CHECK(ops::simd::phase_buffer_cap(g, 100) == 100);  // a smaller cap stays
+  CHECK(ops::simd::phase_buffer_cap(g3, big) == big);
+  Tensor y1 = Tensor::zeros(out_shape(c)), y2 = Tensor::zeros(out_shape(c)), y3 = Tensor::zeros(out_shape(c));
+  run_dispatch(c, in.x, in.w, &in.b, y1);
+  esm::set_num_threads(2);
+  CHECK(ops::simd::phase_buffer_cap(g, big) == big);
+  run_dispatch(c, in.x, in.w, &in.b, y2);
+  // Inside a parallel region (a paired run's branch) a conv runs on its thread alone.
+  bool inner_small = false;
+#if defined(_OPENMP)
+#pragma omp parallel num_threads(2)
+  {
+#pragma omp single
+    {
+      inner_small = ops::simd::phase_buffer_cap(g, big) == small;
+      run_dispatch(c, in.x, in.w, &in.b, y3);
+    }
+  }
+#else
+  inner_small = true;
+  run_dispatch(c, in.x, in.w, &in.b, y3);
+#endif
+  CHECK(inner_small);
+  CHECK(identical(y1, y2));
+  CHECK(identical(y1, y3));
+  ESM_CHECK_CLOSE(y1, want, kFastRtol, kFastAtol, c.name);
+  esm::set_num_threads(saved);
+  // What the copy really used: a fresh thread's scratch (thread_local) after one conv.
+  auto scratch_after = [&](int threads) {
+    std::size_t floats = 0;
+    std::thread t([&] {
+      esm::set_num_threads(threads);
+      Tensor y = Tensor::zeros(out_shape(c));
+      ops::simd::conv_forward_gemm(in.x.data<float>(), in.w.data<float>(), in.b.data<float>(), y.data<float>(), g,
+                                   c.act);
+      floats = ops::simd::detail::scratch_buffer().capacity();
+    });
+    t.join();
+    return floats;
+  };
+  const std::size_t one = scratch_after(1), team = scratch_after(2);
+  CHECK(one <= std::size_t(small + 2048));  // a chunk plus its slack
+  CHECK(team >= std::size_t(16 * 132 * 259));  // the whole padded input at once
 }
 
 TEST_CASE("dispatcher: forcing a path really runs it, and it is reported") {

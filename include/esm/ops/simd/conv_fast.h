@@ -207,6 +207,23 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
 // scratch memory (kept per thread) stays small next to the activations.
 constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 
+// A 2-d conv that runs on one thread (one thread in all, or one branch of a
+// paired run, model/esmstereo.h) copies its input in chunks of at most
+// 1 MiB instead: it reads each chunk right after copying it, so the copy is
+// still in L2. Measured (2-core AMD EPYC, one thread, min of 30 interleaved
+// runs): 3-8% faster on the S/M/L convs at 1/1 and 1/2 of KITTI size, the
+// same bits (every output's sum is formed in the same order). With a team
+// the chunks stay large: each chunk is one parallel region with a barrier
+// after its copy, and 2 MiB chunks measured up to 13% slower on two threads.
+// 3-d convs keep the large chunks (smaller ones re-read more of their
+// KD-deep input windows: 1.2-1.56x slower at 2 MiB, bench/RESULTS.md).
+constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
+inline int64_t phase_buffer_cap(const ::esm::ops::detail::ConvGeom& g, int64_t max_buffer_floats) {
+  const bool two_d = g.out[0] <= 1;
+  const bool one_thread = num_threads() <= 1 || in_parallel();
+  return two_d && one_thread ? std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread) : max_buffer_floats;
+}
+
 // How a forward conv's phase-split input copy is chunked: along depth for
 // 3-d convs (cd = 0), along rows for 2-d ones (cd = 1), in equal chunks of
 // `chunk` output slices/rows so that a chunk's copy of `planes` channels
@@ -307,7 +324,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = cin_g * KK;
   const int64_t planes = g.n * g.cin;
-  const PhaseChunks pc = plan_phase_chunks(g, planes, max_buffer_floats);
+  const PhaseChunks pc = plan_phase_chunks(g, planes, phase_buffer_cap(g, max_buffer_floats));
   const int cd = pc.cd;
   const int64_t rows_total = pc.rows_total, chunk = pc.chunk;
 

@@ -214,6 +214,8 @@ class Scratch {
     }
     return p_;
   }
+  // Floats held (what get() grew to so far).
+  std::size_t capacity() const { return cap_; }
 
  private:
   void release() {
