@@ -435,7 +435,8 @@ def main() -> int:
                     f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
                     f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', '(unset)')} "
                     f"(all unset: esm-bench bounds the spin itself, GOMP_SPINCOUNT=5000; "
-                    f"ONNX Runtime's own thread pool spins by default)")
+                    f"ONNX Runtime's own thread pool spins by default); "
+                    f"ESM_PAIR_PARALLEL={os.environ.get('ESM_PAIR_PARALLEL', '(unset: paired with 2 threads)')}")
     for r in results:
         if "esm_summary" in r:
             head.append(f"esm-bench {r['variant']} summary: {r['esm_summary']}")

@@ -311,8 +311,8 @@ const char* kUsage =
     "When none of OMP_WAIT_POLICY, GOMP_SPINCOUNT and KMP_BLOCKTIME is set, esm-bench bounds\n"
     "OpenMP's idle spinning (GOMP_SPINCOUNT=5000, KMP_BLOCKTIME=0) and re-executes itself once;\n"
     "set OMP_WAIT_POLICY=PASSIVE on cores shared with other busy programs, ACTIVE on dedicated ones.\n"
-    "ESM_PAIR_PARALLEL=1 runs the two images' feature branches side by side with --threads 2\n"
-    "(esm::Model::set_pair_parallel; the stage breakdown's profiled runs stay unpaired).\n";
+    "With --threads 2 the two images' feature branches run side by side (esm::Model::set_pair_parallel;\n"
+    "ESM_PAIR_PARALLEL=0 turns it off; the stage breakdown's profiled runs stay unpaired).\n";
 
 }  // namespace
 

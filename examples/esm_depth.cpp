@@ -104,8 +104,9 @@ const char* const kUsage =
     "                     OpenMP's idle spinning (GOMP_SPINCOUNT=5000, KMP_BLOCKTIME=0) and\n"
     "                     re-executes itself once; PASSIVE suits cores shared with other busy\n"
     "                     programs, ACTIVE dedicated ones\n"
-    "  ESM_PAIR_PARALLEL=1  with --threads 2 on the CPU, run the left and right images' feature\n"
-    "                     branches side by side (S-gwc ~15% faster, 10-60 MB more memory; docs/usage.md)\n";
+    "  ESM_PAIR_PARALLEL=0  with --threads 2 on the CPU, do not run the left and right images'\n"
+    "                     feature branches side by side (on by default: S-gwc 8-18% faster, 5-45 MB\n"
+    "                     more memory; docs/usage.md)\n";
 
 // ---------------------------------------------------------------------------
 // Paths.

@@ -110,8 +110,8 @@ inline int64_t round_up32(int64_t v) { return (v + 31) / 32 * 32; }
 // at least 4 cells (its 5x5 convolutions pad by 1), so S needs 64, M and L 32.
 inline int64_t min_padded_side(Variant v) { return v == Variant::S ? 64 : 32; }
 
-// ESM_PAIR_PARALLEL=1 (or on, yes) turns Model::set_pair_parallel's default on.
-inline bool pair_parallel_from_env() { return ops::detail::env_switch("ESM_PAIR_PARALLEL", false); }
+// ESM_PAIR_PARALLEL=0 (or off, no) turns Model::set_pair_parallel's default off.
+inline bool pair_parallel_from_env() { return ops::detail::env_switch("ESM_PAIR_PARALLEL", true); }
 
 }  // namespace detail
 
@@ -275,20 +275,23 @@ class Model {
   void set_precision(ops::Precision p) { state().precision = p; }
   ops::Precision precision() const { return state().precision; }
 
-  // Pairing: with exactly two OpenMP threads, the left and right images'
-  // feature branches (backbone, FeatUp, stems, matching features: about two
-  // thirds of an S run) run side by side, one thread each, the right one in
-  // a second arena, instead of one after the other with every op split over
-  // both threads (model/esmstereo.h). Same result bit for bit, in float32
-  // and bf16. Measured at 384x1248 (bench/RESULTS.md, a noisy 2-core
-  // machine): S-gwc 14-19% and M-gwc 3-15% faster by median with passive
-  // waiting, S-gwc ~8% with the tools' bounded spin. But the second arena
-  // holds the right branch's peak for the whole run (S-gwc +24 MiB, M +25
-  // MiB, L +41 MiB; esm-depth S-gwc at KITTI size 98-101 MB instead of
-  // 88 MB, at issue #4's 100 MB budget), so it is off by default;
-  // ESM_PAIR_PARALLEL=1 (on, yes) turns the default on. Not used while
-  // stages are kept, a profiler or conv trace is set, or when called from
-  // inside a parallel region. Not synchronised.
+  // Pairing (on by default): with exactly two OpenMP threads, the left and
+  // right images' feature branches (backbone, FeatUp, stems, matching
+  // features: about two thirds of an S run) run side by side, one thread
+  // each, the right one in a second arena, instead of one after the other
+  // with every op split over both threads (model/esmstereo.h). Same result
+  // bit for bit, in float32 and bf16. Measured at 384x1248 (bench/RESULTS.md,
+  // noisy 2-core machines, the tools' bounded spin): S-gwc 8-18%, M-gwc
+  // 8-35% and L-gwc 0-30% faster by median; the gain grows with the load
+  // other programs put on the cores (far fewer synchronisation points).
+  // The second arena holds the right branch's peak for the whole run;
+  // esm-depth at KITTI size
+  // peaks at 93 MB for S-gwc (88 unpaired), 152 MB for M-gwc and 259 MB for
+  // L-gwc (214 unpaired), inside issue #4's 100 / 300 MB budgets.
+  // set_pair_parallel(false), or ESM_PAIR_PARALLEL=0 (off, no) in the
+  // environment when the Model is made, turns it off. Not used at other
+  // thread counts, while stages are kept, a profiler or conv trace is set,
+  // or when called from inside a parallel region. Not synchronised.
   void set_pair_parallel(bool on) { state().pair_parallel = on; }
   bool pair_parallel() const { return state().pair_parallel; }
   // Whether the last run did run its two feature branches side by side.
