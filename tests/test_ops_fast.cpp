@@ -19,6 +19,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <string>
 #include <thread>
 #include <vector>
@@ -645,6 +646,27 @@ TEST_CASE("SIMD activation epilogue: accuracy against the scalar specification")
       // relative bound (2.3e-7 measured; 1 ulp = 1.2e-7); the tails of SiLU near -inf are 1e-30-ish.
       case Activation::SiLU:
       case Activation::Sigmoid: CHECK(max_rel <= 1e-6); break;
+    }
+  }
+  // Non-finite and huge inputs, through the vector code (64 values, not a
+  // scalar tail), give what the scalar specification (std::exp) gives:
+  // NaN stays NaN, e^(+inf) is inf, e^(-inf) is 0.
+  const float inf = std::numeric_limits<float>::infinity(), nan = std::numeric_limits<float>::quiet_NaN();
+  const float special[] = {nan, inf, -inf, 1e30f, -1e30f, 89.0f, -89.0f, 0.0f};
+  for (Activation a : {Activation::SiLU, Activation::Sigmoid}) {
+    CAPTURE(esm::activation_name(a));
+    std::vector<float> x(64);
+    for (std::size_t i = 0; i < x.size(); ++i) x[i] = special[i % 8];
+    std::vector<float> y = x;
+    ops::simd::activation_inplace(y.data(), int64_t(y.size()), a);
+    for (std::size_t i = 0; i < x.size(); ++i) {
+      CAPTURE(x[i]);
+      const float want = esm::apply_activation(a, x[i]);
+      if (std::isnan(want)) {
+        CHECK(std::isnan(y[i]));
+      } else {
+        CHECK((y[i] == want || std::fabs(double(y[i]) - double(want)) <= 1e-6 * std::fabs(double(want)) + 1e-30));
+      }
     }
   }
 }
