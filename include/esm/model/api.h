@@ -285,9 +285,9 @@ class Model {
   // 8-35% and L-gwc 0-30% faster by median; the gain grows with the load
   // other programs put on the cores (far fewer synchronisation points).
   // The second arena holds the right branch's peak for the whole run;
-  // esm-depth at KITTI size
-  // peaks at 93 MB for S-gwc (88 unpaired), 152 MB for M-gwc and 259 MB for
-  // L-gwc (214 unpaired), inside issue #4's 100 / 300 MB budgets.
+  // esm-depth at KITTI size peaks at 93 MB for S-gwc (88 unpaired), 152 MB
+  // for M-gwc and 259 MB for L-gwc (214 unpaired), inside issue #4's
+  // 100 / 300 MB budgets.
   // set_pair_parallel(false), or ESM_PAIR_PARALLEL=0 (off, no) in the
   // environment when the Model is made, turns it off. Not used at other
   // thread counts, while stages are kept, a profiler or conv trace is set,
