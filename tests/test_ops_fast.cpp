@@ -120,6 +120,25 @@ Shape out_shape(const Case& c) {
   return Shape{};
 }
 
+// The engine's geometry of a forward conv case (2-d: depth 1), as the dispatcher builds it.
+esm::ops::detail::ConvGeom geom_of(const Case& c) {
+  const Shape s = out_shape(c);
+  esm::ops::detail::ConvGeom g;
+  const bool d3 = is3d(c.op);
+  g.n = c.n, g.cin = c.cin, g.cout = c.cout, g.groups = c.groups;
+  for (int d = 0; d < 3; ++d) {
+    const int i = d3 ? d : d - 1;
+    if (i < 0) continue;
+    g.in[d] = c.in[std::size_t(i)];
+    g.out[d] = s[2 + i];
+    g.k[d] = c.k[std::size_t(i)];
+    g.stride[d] = at(c.stride, std::size_t(i), 1);
+    g.pad[d] = at(c.pad, std::size_t(i), 0);
+    g.dil[d] = at(c.dil, std::size_t(i), 1);
+  }
+  return g;
+}
+
 void run_ref(const Case& c, const Tensor& x, const Tensor& w, const Tensor* b, Tensor& y) {
   switch (c.op) {
     case ConvOp::Conv2d: ops::conv2d_ref(x, w, b, y, p2(c)); break;
@@ -395,19 +414,7 @@ TEST_CASE("fast conv: chunked phase buffer (bounded scratch) gives the same resu
     const Shape s = out_shape(c);
     Tensor want = Tensor::zeros(s);
     run_ref(c, in.x, in.w, &in.b, want);
-    esm::ops::detail::ConvGeom g;
-    const bool d3 = is3d(c.op);
-    g.n = c.n, g.cin = c.cin, g.cout = c.cout, g.groups = c.groups;
-    for (int d = 0; d < 3; ++d) {
-      const int i = d3 ? d : d - 1;
-      if (i < 0) continue;
-      g.in[d] = c.in[std::size_t(i)];
-      g.out[d] = s[2 + i];
-      g.k[d] = c.k[std::size_t(i)];
-      g.stride[d] = at(c.stride, std::size_t(i), 1);
-      g.pad[d] = at(c.pad, std::size_t(i), 0);
-      g.dil[d] = at(c.dil, std::size_t(i), 1);
-    }
+    const esm::ops::detail::ConvGeom g = geom_of(c);
     for (int64_t cap : {int64_t(1), int64_t(700), int64_t(5000), int64_t(1) << 30}) {
       CAPTURE(cap);
       esm_test::Guarded y(s);
@@ -451,9 +458,7 @@ TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8
   const Inputs in = make_inputs(c, 5);
   Tensor want = Tensor::zeros(out_shape(c));
   run_ref(c, in.x, in.w, &in.b, want);
-  esm::ops::detail::ConvGeom g;
-  g.n = 1, g.cin = 16, g.cout = 24, g.in[1] = 130, g.in[2] = 257, g.out[1] = 130, g.out[2] = 257;
-  g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
+  const esm::ops::detail::ConvGeom g = geom_of(c);
   esm::ops::detail::ConvGeom g3 = g;  // a 3-d conv keeps the large chunks on one thread too
   g3.in[0] = g3.out[0] = 4, g3.k[0] = 3, g3.pad[0] = 1;
   const int64_t big = ops::simd::kMaxPhaseBufferFloats, small = ops::simd::kMaxPhaseBufferFloatsOneThread;

@@ -218,8 +218,13 @@ constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 // 3-d convs keep the large chunks (smaller ones re-read more of their
 // KD-deep input windows: 1.2-1.56x slower at 2 MiB, bench/RESULTS.md).
 constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
+
+// The dimension a conv's phase-split copy is chunked along: depth (0) for a
+// 3-d conv with more than one output slice, rows (1) otherwise (2-d convs).
+inline int phase_chunk_dim(const ::esm::ops::detail::ConvGeom& g) { return g.out[0] > 1 ? 0 : 1; }
+
 inline int64_t phase_buffer_cap(const ::esm::ops::detail::ConvGeom& g, int64_t max_buffer_floats) {
-  const bool two_d = g.out[0] <= 1;
+  const bool two_d = phase_chunk_dim(g) == 1;
   const bool one_thread = num_threads() <= 1 || in_parallel();
   return two_d && one_thread ? std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread) : max_buffer_floats;
 }
@@ -237,7 +242,7 @@ struct PhaseChunks {
 inline PhaseChunks plan_phase_chunks(const ::esm::ops::detail::ConvGeom& g, int64_t planes,
                                      int64_t max_buffer_floats) {
   PhaseChunks pc;
-  pc.cd = g.out[0] > 1 ? 0 : 1;
+  pc.cd = phase_chunk_dim(g);
   const int cd = pc.cd;
   pc.reach = ((g.k[cd] - 1) * g.dil[cd]) / g.stride[cd] + 1;
   int64_t per_row = planes * g.stride[0] * g.stride[1] * g.stride[2];  // floats per buffer row along cd
