@@ -32,13 +32,16 @@ tsan() {
 
 asan() {
   BUILD=${ESM_ASAN_BUILD_DIR:-build-asan}
-  # -O1 -g1 (RelWithDebInfo with its flags replaced, so no -O3 is added): the usual sanitizer
-  # level, line numbers in reports; it compiles about 2.5x faster than -O3 and the suite runs as
-  # fast. Not built: the benchmarks (not tests), the CUDA backend (nvcc code is not instrumented;
+  # -O2 -g1 (RelWithDebInfo with its flags replaced, so no -O3 is added), line numbers in
+  # reports. Measured on test_fused_ir (2-core EPYC, 2026-12-22): it compiles in the same time at
+  # -O1 and -O2 (1m59 / 1m54) and runs 138 s at -O1, 122 s at -O2. (Before simd.h's x86 ops were
+  # written with the intrinsics themselves it ran 287 s at -O2: xsimd's operators stayed calls
+  # and the GEMM tile's accumulators lived in instrumented memory.) Not built: the benchmarks
+  # (not tests), the CUDA backend (nvcc code is not instrumented;
   # its host logic, tests/test_cuda_host.cpp, is plain C++ and is part of this build) and the
   # install rules (the install_consumer packaging test builds an uninstrumented consumer; it runs
   # in scripts/test.sh).
-  cmake -S . -B "$BUILD" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -g1 -DNDEBUG" \
+  cmake -S . -B "$BUILD" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" \
     -DESM_SANITIZE=ON -DESM_BUILD_BENCH=OFF -DESM_CUDA=OFF -DESM_INSTALL=OFF ${ESM_CMAKE_ARGS:-}
   cmake --build "$BUILD" -j "$JOBS"
   export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1:abort_on_error=0:strict_string_checks=1:detect_stack_use_after_return=1}

@@ -60,12 +60,36 @@ namespace simd {
 using vf = xsimd::batch<float>;
 constexpr int kW = static_cast<int>(vf::size);
 inline const char* isa_name() { return vf::arch_type::name(); }
+// Loads, stores, broadcast and a*b + c. On x86 these are the intrinsics
+// themselves: xsimd's operators are plain `inline` functions a few calls deep,
+// which a Release build inlines, but a sanitizer build (scripts/sanitize.sh)
+// kept them as calls, so the GEMM tile's accumulators lived in instrumented
+// memory: test_fused_ir ran 287 s under ASan + UBSan at -O2, 122 s with these.
+// The Release code is the same (S-gwc bit-identical, same time). xsimd's
+// default architecture has 16-float AVX-512 registers where AVX512F is on and
+// 8-float AVX2 ones with FMA; the static_asserts hold it to that.
+#if defined(__AVX512F__)
+static_assert(sizeof(vf) == sizeof(__m512), "esm: xsimd's batch<float> is not the AVX-512 register");
+ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(_mm512_loadu_ps(p)); }
+ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { _mm512_storeu_ps(p, v); }
+ESM_ALWAYS_INLINE vf vset(float s) { return vf(_mm512_set1_ps(s)); }
+ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(_mm512_fmadd_ps(a, b, c)); }
+ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(_mm512_add_ps(a, b)); }
+#elif defined(__AVX2__) && defined(__FMA__)
+static_assert(sizeof(vf) == sizeof(__m256), "esm: xsimd's batch<float> is not the AVX2 register");
+ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(_mm256_loadu_ps(p)); }
+ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { _mm256_storeu_ps(p, v); }
+ESM_ALWAYS_INLINE vf vset(float s) { return vf(_mm256_set1_ps(s)); }
+ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(_mm256_fmadd_ps(a, b, c)); }
+ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(_mm256_add_ps(a, b)); }
+#else
 ESM_ALWAYS_INLINE vf vload(const float* p) { return vf::load_unaligned(p); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(s); }
-ESM_ALWAYS_INLINE vf vzero() { return vf(0.0f); }
-ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return xsimd::fma(a, b, c); }  // a*b + c
+ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return xsimd::fma(a, b, c); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return a + b; }
+#endif
+ESM_ALWAYS_INLINE vf vzero() { return vset(0.0f); }
 ESM_ALWAYS_INLINE vf vmax(const vf& a, const vf& b) { return xsimd::max(a, b); }
 ESM_ALWAYS_INLINE vf vmin(const vf& a, const vf& b) { return xsimd::min(a, b); }
 
