@@ -676,8 +676,10 @@ TEST_CASE("SIMD activation epilogue: accuracy against the scalar specification")
   }
 }
 
-TEST_CASE("SGEMM: gemm_bias_act against a double-precision product") {
-  for (auto mnk : {std::vector<int64_t>{1, 1, 1}, {7, 5, 3}, {8, 48, 16}, {13, 97, 33}, {64, 300, 200}, {3, 1000, 0}}) {
+TEST_CASE("SGEMM: gemm_bias_act against a double-precision product, in every loop order") {
+  // On a team of two or more threads Auto loops {200, 1000, 40} panels outer (gemm.h), the others tiles outer.
+  for (auto mnk : {std::vector<int64_t>{1, 1, 1}, {7, 5, 3}, {8, 48, 16}, {13, 97, 33}, {64, 300, 200}, {3, 1000, 0},
+                   {200, 1000, 40}, {101, 5000, 16}}) {
     const int64_t M = mnk[0], N = mnk[1], K = mnk[2];
     CAPTURE(M);
     CAPTURE(N);
@@ -689,6 +691,14 @@ TEST_CASE("SGEMM: gemm_bias_act against a double-precision product") {
     ops::simd::gemm_bias_act(M, N, K, A.data<float>(), lda, B.data<float>(), ldb, bias.data<float>(),
                              Activation::ReLU, C.t.data<float>());
     CHECK(C.intact());
+    for (ops::simd::GemmOrder order : {ops::simd::GemmOrder::TilesOuter, ops::simd::GemmOrder::PanelsOuter}) {
+      CAPTURE(static_cast<int>(order));
+      esm_test::Guarded C2(Shape{M, N});
+      ops::simd::gemm_bias_act(M, N, K, A.data<float>(), lda, B.data<float>(), ldb, bias.data<float>(),
+                               Activation::ReLU, C2.t.data<float>(), order);
+      CHECK(C2.intact());
+      CHECK(identical(C2.t, C.t));  // the same sums in the same order
+    }
     Tensor want = Tensor::zeros(Shape{M, N});
     for (int64_t m = 0; m < M; ++m)
       for (int64_t n = 0; n < N; ++n) {

@@ -19,7 +19,8 @@
 // kNV vectors of B and broadcasts kMR weights (8 x 48 on AVX-512). The tile
 // loop for one block of q visits every weight panel while that block's B
 // rows are hot in L1/L2 (for a 3x3 conv the K rows of one q tile overlap:
-// Cin*KH rows of ~kNR+KW floats). Bias + activation are applied in
+// Cin*KH rows of ~kNR+KW floats); the expansions (short K, many panels)
+// loop the other way round, each panel over a run of tiles (GemmOrder). Bias + activation are applied in
 // registers before the single store of each output (fused epilogue).
 //
 // The B rows are read in place (packing each tile measured slower); the
@@ -66,6 +67,15 @@ struct GemmPhase {
   }
 };
 
+// The loop order inside a task (run_gemm_conv). Tiles outer: each q tile
+// visits every weight panel while its B rows are hot in L1. Panels outer:
+// each panel sweeps the task's run of tiles, so its output rows are written
+// left to right and the tile store's prefetch of the next tile's lines hits.
+// Auto picks panels outer for the expansions (short K, many panels; see
+// run_gemm_conv), tiles outer otherwise. Every output is the same sum in the
+// same order either way: the bits do not depend on it.
+enum class GemmOrder { Auto, TilesOuter, PanelsOuter };
+
 // The whole problem: input buffer, output tensor, phases.
 struct GemmConv {
   int64_t N = 1, G = 1, cout_g = 1;
@@ -79,6 +89,7 @@ struct GemmConv {
   int64_t sd = 1, sh = 1, sw = 1;  // output strides of the phases (1 for forward convs)
   const float* bias = nullptr;     // [G*cout_g] or null
   Activation act = Activation::None;
+  GemmOrder order = GemmOrder::Auto;  // PanelsOuter applies to single-phase 2-d problems only
   // phases[0 .. num_phases): the problem's phases. The vector only grows, so
   // a GemmConv reused call after call (a thread's workspace, see
   // workspace()) keeps the phases' koff storage: no allocation in steady state.
@@ -318,12 +329,36 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   if (tiles_max == 0) return;  // no output: nothing to prepare either
   const int64_t target = 12 * int64_t(nt);
   const int64_t tiles_all = c.N * c.G * tiles_max;
-  const int64_t tpc = std::max<int64_t>(1, std::min<int64_t>(16, tiles_all / target));
+  // Panels outer (GemmOrder) for a team's 2-d single-phase problems with
+  // K <= 128, at least 12 panels and fewer than two tiles per task in the
+  // tiles-outer split: the expansions at 1/16 (64->384, 88->528, 120->720).
+  // Tiles outer, each of their tasks is one tile visiting every panel, and
+  // the two threads' tiles interleave along every output row (why that is
+  // slow is not pinned down: suppressing the store's prefetch of the next
+  // tile's lines changed nothing). Same-process interleaved A/B (plain GEMM + SiLU, min of 40
+  // runs, three runs, 2-core EPYC, 2026-12-22): on two threads panels outer
+  // took 0.63-0.85 of the time for those three, 0.97-1.32 for the
+  // expansions at 1/2-1/8, 1.25-1.44 for 208->1248 and 96->32; on one thread
+  // 0.99-1.11 for all of them. So the tiles stay outer elsewhere. A task then
+  // holds a run of tiles whose B rows (about 128K floats) stay in L2 while
+  // each of its panels sweeps them.
+  const bool parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
+  const bool panel_outer = c.num_phases == 1 && ud_max == 1 &&
+                           (c.order == GemmOrder::PanelsOuter ||
+                            (c.order == GemmOrder::Auto && parallel && k_max <= 128 && panels >= 12 &&
+                             tiles_all < 2 * target));
+  int64_t tpc = std::max<int64_t>(1, std::min<int64_t>(16, tiles_all / target));
+  if (panel_outer) {
+    const int64_t cap = std::max<int64_t>(1, (int64_t(128) << 10) / (std::max<int64_t>(k_max, 1) * kNR));
+    tpc = std::min(tiles_max, cap);
+    tpc = ceil_div(tiles_max, ceil_div(tiles_max, tpc));  // equal runs
+  }
   const int64_t qtasks = c.N * c.G * ceil_div(tiles_max, tpc);
   const int64_t udsplit = qtasks < target ? std::min<int64_t>(ud_max, ceil_div(target, qtasks)) : 1;
   const int64_t udc = ceil_div(ud_max, udsplit);
   int64_t msplit = 1;
-  if (qtasks * udsplit < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks * udsplit));
+  if (panel_outer) msplit = std::min<int64_t>(panels, ceil_div(target, qtasks * udsplit));
+  else if (qtasks * udsplit < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks * udsplit));
   const int64_t ppc = ceil_div(panels, msplit);
   tasks.clear();
   tasks.reserve(static_cast<std::size_t>(qtasks * udsplit * msplit + 16));
@@ -338,7 +373,6 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
   const int64_t cout = c.G * c.cout_g;
-  const bool parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
   (void)parallel;
 #if defined(_OPENMP)
 #pragma omp parallel if (parallel)
@@ -376,11 +410,11 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
           const float* Ag = P.A + T.g * P.a_group_stride;
           const int64_t ybase_d = (c.sd * ud + P.rd) * c.OH;
           const int64_t t_end = std::min(T.t1, tiles_of[static_cast<std::size_t>(ph)]);
-          for (int64_t t = T.t0; t < t_end; ++t) {
+          // Tile t's output runs, B rows and layout; false: no output in it.
+          auto tile_setup = [&](int64_t t, int& nseg, bool& direct, const float*& Bt, const int64_t*& ko) {
             const int64_t q0 = t * kNR;
             const int64_t qend = std::min(q0 + kNR, qlen);
-            // Output runs of this tile.
-            int nseg = 0;
+            nseg = 0;
             for (int64_t q = q0; q < qend;) {
               const int64_t uh = q / c.row, uw = q - uh * c.row;
               if (uw >= P.UW) {
@@ -394,13 +428,13 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
               ++nseg;
               q += len;
             }
-            if (nseg == 0) continue;
-            const bool direct = nseg == 1 && seg[0].len == kNR && c.sw == 1;
+            if (nseg == 0) return false;
+            direct = nseg == 1 && seg[0].len == kNR && c.sw == 1;
             // B rows are read in place (measured faster than packing each
             // tile: one tile's rows stay in L1/L2 for all weight panels); a
             // tile that would read past the end of the buffer is copied.
-            const float* Bt = B0 + q0;
-            const int64_t* ko = P.koff.data();
+            Bt = B0 + q0;
+            ko = P.koff.data();
             if (P.K > 0 && xoff + q0 + koff_max[static_cast<std::size_t>(ph)] + kNR > c.x_len) {
               float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
               for (int64_t k = 0; k < P.K; ++k) {
@@ -411,6 +445,25 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
               Bt = bp;
               ko = nullptr;  // packed: row k at bp + k*kNR
             }
+            return true;
+          };
+          auto tile_panel = [&](int64_t p, int nseg, bool direct, const float* Bt, const int64_t* ko) {
+            const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
+            detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr, c.act,
+                                  yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
+          };
+          int nseg = 0;
+          bool direct = false;
+          const float* Bt = nullptr;
+          const int64_t* ko = nullptr;
+          if (panel_outer) {
+            for (int64_t p = T.p0; p < T.p1; ++p)
+              for (int64_t t = T.t0; t < t_end; ++t)
+                if (tile_setup(t, nseg, direct, Bt, ko)) tile_panel(p, nseg, direct, Bt, ko);
+            continue;
+          }
+          for (int64_t t = T.t0; t < t_end; ++t) {
+            if (!tile_setup(t, nseg, direct, Bt, ko)) continue;
 #if defined(__GNUC__) || defined(__clang__)
             // The next tile's B rows, into L2: a 1x1 conv's K rows (or a 3x3
             // conv's Cin*KH rows) are K separate streams, more than the
@@ -422,11 +475,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
                 for (int v = 0; v < kNV; ++v) __builtin_prefetch(Bn + ko[k] + v * kW, 0, 2);
             }
 #endif
-            for (int64_t p = T.p0; p < T.p1; ++p) {
-              const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
-              detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr,
-                                    c.act, yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
-            }
+            for (int64_t p = T.p0; p < T.p1; ++p) tile_panel(p, nseg, direct, Bt, ko);
           }
         }
       }
@@ -465,12 +514,13 @@ inline void setup_flat_gemm(GemmConv& c, const float* A, int64_t M, int64_t K, c
 // dimensions lda, ldb and ldc = N (C contiguous). B must hold K rows of ldb
 // floats (the last row at least N). A plain SGEMM on the engine above.
 inline void gemm_bias_act(int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B, int64_t ldb,
-                          const float* bias, Activation act, float* C) {
+                          const float* bias, Activation act, float* C, GemmOrder order = GemmOrder::Auto) {
   if (M <= 0 || N <= 0) return;
   thread_local Scratch pack;
   float* Ap = pack.get(static_cast<std::size_t>(packed_weights_size(M, K)));
   GemmConv& c = GemmConv::workspace(3);
   setup_flat_gemm(c, Ap, M, K, B, K == 0 ? 0 : (K - 1) * ldb + N, ldb, N, bias, act, C, N, 0);
+  c.order = order;
   run_gemm_conv(c, ceil_div(M, kMR), [&](int64_t p) {
     pack_panel(Ap, M, K, p, [&](int64_t m, int64_t k) { return A[m * lda + k]; });
   });
