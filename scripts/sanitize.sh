@@ -37,8 +37,8 @@ asan() {
   # -O1 and -O2 (1m59 / 1m54) and runs 138 s at -O1, 122 s at -O2. (Before simd.h's x86 ops were
   # written with the intrinsics themselves it ran 287 s at -O2: xsimd's operators stayed calls
   # and the GEMM tile's accumulators lived in instrumented memory.) Not built: the benchmarks
-  # (not tests), the CUDA backend (nvcc code is not instrumented;
-  # its host logic, tests/test_cuda_host.cpp, is plain C++ and is part of this build) and the
+  # (not tests), the CUDA backend (nvcc code is not instrumented; its host logic,
+  # tests/test_cuda_host.cpp, is plain C++ and is part of this build) and the
   # install rules (the install_consumer packaging test builds an uninstrumented consumer; it runs
   # in scripts/test.sh).
   cmake -S . -B "$BUILD" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" \

@@ -19,9 +19,10 @@
 // kNV vectors of B and broadcasts kMR weights (8 x 48 on AVX-512). The tile
 // loop for one block of q visits every weight panel while that block's B
 // rows are hot in L1/L2 (for a 3x3 conv the K rows of one q tile overlap:
-// Cin*KH rows of ~kNR+KW floats); the expansions (short K, many panels)
-// loop the other way round, each panel over a run of tiles (GemmOrder). Bias + activation are applied in
-// registers before the single store of each output (fused epilogue).
+// Cin*KH rows of ~kNR+KW floats); a team's 1/16 expansions (short K, many
+// panels) loop the other way round, each panel over a run of tiles
+// (GemmOrder). Bias + activation are applied in registers before the single
+// store of each output (fused epilogue).
 //
 // The B rows are read in place (packing each tile measured slower); the
 // next tile's output lines are prefetched for writing. Per task the output
@@ -69,11 +70,10 @@ struct GemmPhase {
 
 // The loop order inside a task (run_gemm_conv). Tiles outer: each q tile
 // visits every weight panel while its B rows are hot in L1. Panels outer:
-// each panel sweeps the task's run of tiles, so its output rows are written
-// left to right and the tile store's prefetch of the next tile's lines hits.
-// Auto picks panels outer for the expansions (short K, many panels; see
-// run_gemm_conv), tiles outer otherwise. Every output is the same sum in the
-// same order either way: the bits do not depend on it.
+// each panel sweeps the task's run of tiles, writing its output rows left to
+// right. Auto picks panels outer only where it measured faster (a team's
+// expansions at 1/16; see run_gemm_conv), tiles outer otherwise. Every output
+// is the same sum in the same order either way: the bits do not depend on it.
 enum class GemmOrder { Auto, TilesOuter, PanelsOuter };
 
 // The whole problem: input buffer, output tensor, phases.
@@ -335,13 +335,13 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   // Tiles outer, each of their tasks is one tile visiting every panel, and
   // the two threads' tiles interleave along every output row (why that is
   // slow is not pinned down: suppressing the store's prefetch of the next
-  // tile's lines changed nothing). Same-process interleaved A/B (plain GEMM + SiLU, min of 40
-  // runs, three runs, 2-core EPYC, 2026-12-22): on two threads panels outer
-  // took 0.63-0.85 of the time for those three, 0.97-1.32 for the
-  // expansions at 1/2-1/8, 1.25-1.44 for 208->1248 and 96->32; on one thread
-  // 0.99-1.11 for all of them. So the tiles stay outer elsewhere. A task then
-  // holds a run of tiles whose B rows (about 128K floats) stay in L2 while
-  // each of its panels sweeps them.
+  // tile's lines changed nothing). Same-process interleaved A/B (plain GEMM
+  // + SiLU, min of 40 runs, three runs, 2-core EPYC, 2026-12-22): on two
+  // threads panels outer took 0.63-0.85 of the time for those three,
+  // 0.97-1.32 for the expansions at 1/2-1/8, 1.25-1.44 for 208->1248 and
+  // 96->32; on one thread 0.99-1.11 for all of them. So the tiles stay outer
+  // elsewhere. A task then holds a run of tiles whose B rows (about 128K
+  // floats) stay in L2 while each of its panels sweeps them.
   const bool parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
   const bool panel_outer = c.num_phases == 1 && ud_max == 1 &&
                            (c.order == GemmOrder::PanelsOuter ||
@@ -373,7 +373,6 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
   const int64_t cout = c.G * c.cout_g;
-  (void)parallel;
 #if defined(_OPENMP)
 #pragma omp parallel if (parallel)
 #endif

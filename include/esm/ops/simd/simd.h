@@ -67,21 +67,24 @@ inline const char* isa_name() { return vf::arch_type::name(); }
 // memory: test_fused_ir ran 287 s under ASan + UBSan at -O2, 122 s with these.
 // The Release code is the same (S-gwc bit-identical, same time). xsimd's
 // default architecture has 16-float AVX-512 registers where AVX512F is on and
-// 8-float AVX2 ones with FMA; the static_asserts hold it to that.
+// 8-float AVX2 ones with FMA; the static_assert holds it to that (one set of
+// wrappers, ESM_VX naming the intrinsics of the width).
 #if defined(__AVX512F__)
-static_assert(sizeof(vf) == sizeof(__m512), "esm: xsimd's batch<float> is not the AVX-512 register");
-ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(_mm512_loadu_ps(p)); }
-ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { _mm512_storeu_ps(p, v); }
-ESM_ALWAYS_INLINE vf vset(float s) { return vf(_mm512_set1_ps(s)); }
-ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(_mm512_fmadd_ps(a, b, c)); }
-ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(_mm512_add_ps(a, b)); }
+#define ESM_VX(op) _mm512_##op
+#define ESM_VX_REG __m512
 #elif defined(__AVX2__) && defined(__FMA__)
-static_assert(sizeof(vf) == sizeof(__m256), "esm: xsimd's batch<float> is not the AVX2 register");
-ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(_mm256_loadu_ps(p)); }
-ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { _mm256_storeu_ps(p, v); }
-ESM_ALWAYS_INLINE vf vset(float s) { return vf(_mm256_set1_ps(s)); }
-ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(_mm256_fmadd_ps(a, b, c)); }
-ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(_mm256_add_ps(a, b)); }
+#define ESM_VX(op) _mm256_##op
+#define ESM_VX_REG __m256
+#endif
+#if defined(ESM_VX)
+static_assert(sizeof(vf) == sizeof(ESM_VX_REG), "esm: xsimd's batch<float> is not the AVX-512 / AVX2 register");
+ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(ESM_VX(loadu_ps)(p)); }
+ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { ESM_VX(storeu_ps)(p, v); }
+ESM_ALWAYS_INLINE vf vset(float s) { return vf(ESM_VX(set1_ps)(s)); }
+ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fmadd_ps)(a, b, c)); }
+ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(ESM_VX(add_ps)(a, b)); }
+#undef ESM_VX
+#undef ESM_VX_REG
 #else
 ESM_ALWAYS_INLINE vf vload(const float* p) { return vf::load_unaligned(p); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
