@@ -470,7 +470,11 @@ TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8
   Tensor y1 = Tensor::zeros(out_shape(c)), y2 = Tensor::zeros(out_shape(c)), y3 = Tensor::zeros(out_shape(c));
   run_dispatch(c, in.x, in.w, &in.b, y1);
   esm::set_num_threads(2);
+#if defined(_OPENMP)
   CHECK(ops::simd::phase_buffer_cap(g, big) == big);
+#else
+  CHECK(ops::simd::phase_buffer_cap(g, big) == small);  // no OpenMP: one thread, whatever was asked
+#endif
   run_dispatch(c, in.x, in.w, &in.b, y2);
   // Inside a parallel region (a paired run's branch) a conv runs on its thread alone.
   bool inner_small = false;
@@ -507,7 +511,11 @@ TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8
   };
   const std::size_t one = scratch_after(1), team = scratch_after(2);
   CHECK(one <= std::size_t(small + 2048));  // a chunk plus its slack
+#if defined(_OPENMP)
   CHECK(team >= std::size_t(16 * 132 * 259));  // the whole padded input at once
+#else
+  CHECK(team <= std::size_t(small + 2048));  // no OpenMP: there is no team
+#endif
 }
 
 TEST_CASE("dispatcher: forcing a path really runs it, and it is reported") {
