@@ -44,11 +44,17 @@ double now_s() {
   return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
 }
 
-// Register-only FMA loop: 24 independent accumulator chains per thread.
+// Register-only FMA loop: as many independent accumulator chains per thread
+// as the GEMM micro-kernel keeps (kMR x kNV: 24 where the ISA has 32 vector
+// registers, 12 on AVX2's 16), so that the chains, the two operands and
+// nothing else fit in registers. (24 chains on AVX2 spill to the stack and
+// measure load/store throughput: about half the real peak on a Zen 3.)
+constexpr int kPeakChains = simd::kMR * simd::kNV >= 24 ? 24 : 12;
+
 double fma_peak_gflops(int threads) {
   double best = 0;
   for (int rep = 0; rep < 9; ++rep) {
-    const int64_t iters = 10000000;  // ~40 ms per thread at full speed
+    const int64_t iters = 10000000 * 24 / kPeakChains;  // ~40 ms per thread at full speed
     std::vector<float> sink(static_cast<std::size_t>(threads) * simd::kW, 0.0f);
     const double t0 = now_s();
 #if defined(_OPENMP)
@@ -59,23 +65,32 @@ double fma_peak_gflops(int threads) {
 #if defined(_OPENMP)
       tid = omp_get_thread_num();
 #endif
-      // 24 independent chains in named variables (an array of vectors may be
-      // kept in memory by the compiler, which would measure store bandwidth).
+      // The chains live in named variables (an array of vectors may be kept
+      // in memory by the compiler, which would measure store bandwidth).
       const simd::vf a = simd::vset(0.9999999f), b = simd::vset(1e-7f);
+      simd::vf s = simd::vzero();
 #define ESM_ACC(i) simd::vf c##i = simd::vset(0.001f * float(i + tid));
 #define ESM_FMA(i) c##i = simd::vfma(c##i, a, b);
 #define ESM_ADD(i) s = simd::vadd(s, c##i);
-#define ESM_24(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7) M(8) M(9) M(10) M(11) \
-                  M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) M(20) M(21) M(22) M(23)
-      ESM_24(ESM_ACC)
-      for (int64_t it = 0; it < iters; ++it) {
-        ESM_24(ESM_FMA)
+#define ESM_12(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7) M(8) M(9) M(10) M(11)
+#define ESM_24(M) ESM_12(M) M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) M(20) M(21) M(22) M(23)
+      if constexpr (kPeakChains == 24) {
+        ESM_24(ESM_ACC)
+        for (int64_t it = 0; it < iters; ++it) {
+          ESM_24(ESM_FMA)
+        }
+        ESM_24(ESM_ADD)
+      } else {
+        ESM_12(ESM_ACC)
+        for (int64_t it = 0; it < iters; ++it) {
+          ESM_12(ESM_FMA)
+        }
+        ESM_12(ESM_ADD)
       }
-      simd::vf s = simd::vzero();
-      ESM_24(ESM_ADD)
 #undef ESM_ACC
 #undef ESM_FMA
 #undef ESM_ADD
+#undef ESM_12
 #undef ESM_24
       simd::vstore(sink.data() + tid * simd::kW, s);
     }
@@ -83,7 +98,7 @@ double fma_peak_gflops(int threads) {
     float chk = 0;
     for (float v : sink) chk += v;
     if (chk == 12345.0f) std::printf(" ");  // keep the loop alive
-    const double flops = double(threads) * double(iters) * 24.0 * simd::kW * 2.0;
+    const double flops = double(threads) * double(iters) * double(kPeakChains) * simd::kW * 2.0;
     best = std::max(best, flops / dt * 1e-9);
   }
   return best;
