@@ -129,6 +129,14 @@ std::vector<IRCase> cases() {
       {32, 32, 16, 40, 130, 3, 1, true, false, r6, simd::kFusedBandFloats, false},
       {16, 16, 16, 17, 50, 3, 1, true, true, r6, 16 * 50 * 3, false},
       {12, 12, 20, 13, 29, 5, 2, true, false, si, 1, false},
+      // planes a multiple of 4 KiB (as 192x624 at KITTI's 1/2), whose rows
+      // crowd the L1 (simd::rows_crowd_l1): x's band rows are copied, and
+      // band buffers whose channel stride (16 rows x 32 = 512 floats) would
+      // crowd get a longer one
+      {16, 48, 24, 32, 64, 3, 2, true, false, r6, 1},
+      {16, 32, 16, 32, 32, 3, 1, true, true, r6, 32 * 32 * 5},
+      {16, 32, 16, 64, 32, 3, 1, true, true, r6, 18 * 32 * 32},
+      {16, 16, 16, 64, 32, 3, 1, true, true, r6, 18 * 16 * 32, false},
   };
 }
 

@@ -777,3 +777,26 @@ TEST_CASE("fast paths match the PyTorch conv goldens") {
     ESM_CHECK_CLOSE(y, want, kFastRtol, kFastAtol, n);
   }
 }
+
+TEST_CASE("fast paths: which row strides crowd the L1 (gemm.h rows_crowd_l1)") {
+  // 192x624 planes: a multiple of 4 KiB, every row in one line slot
+  CHECK(ops::simd::rows_crowd_l1(192 * 624, 16));
+  CHECK(ops::simd::rows_crowd_l1(384 * 1248, 96));
+  CHECK(ops::simd::rows_crowd_l1(512, 24));  // 2 KiB: two slots
+  // 96x312 planes fall into 4 slots; few rows never crowd
+  CHECK_FALSE(ops::simd::rows_crowd_l1(96 * 312, 24));
+  CHECK_FALSE(ops::simd::rows_crowd_l1(96 * 312, 144));
+  CHECK_FALSE(ops::simd::rows_crowd_l1(192 * 624, 8));
+  CHECK_FALSE(ops::simd::rows_crowd_l1(194 * 626, 144));
+  // the strides it picks: multiples of 16 floats, never below n, never crowded
+  CHECK(ops::simd::uncrowded_stride(512) == 528);
+  CHECK(ops::simd::uncrowded_stride(500) == 528);
+  CHECK(ops::simd::uncrowded_stride(1000) == 1008);
+  CHECK(ops::simd::uncrowded_stride(1) == 16);
+  for (int64_t n : {int64_t(1), int64_t(100), int64_t(1024), int64_t(192 * 624), int64_t(16 * 312)}) {
+    const int64_t s = ops::simd::uncrowded_stride(n);
+    CHECK(s >= n);
+    CHECK(s % 16 == 0);
+    CHECK_FALSE(ops::simd::rows_crowd_l1(s, 1000));
+  }
+}

@@ -128,10 +128,18 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
 #pragma omp parallel if (nt > 1 && work >= kParallelMinMacs)
 #endif
   {
-    thread_local Scratch t_h, t_p, t_d;
+    thread_local Scratch t_h, t_p, t_d, t_x;
     float* hb = expand ? t_h.get(static_cast<std::size_t>(mid * cap * W)) : nullptr;
     float* pb = t_p.get(static_cast<std::size_t>(plane_max + slack));
-    float* db = proj ? t_d.get(static_cast<std::size_t>(mid * B * OW)) : nullptr;
+    // x's rows of a band, copied where its channel stride would crowd the
+    // L1 (a plane a multiple of 4 KiB, e.g. 192x624: the expansion runs
+    // 20% slower in place, RESULTS.md 2026-12-22); the depthwise outputs'
+    // band likewise gets a channel stride that does not (rows_crowd_l1).
+    const bool copy_x = expand && rows_crowd_l1(HW, g.cin);
+    const int64_t xs = copy_x ? uncrowded_stride(cap * W) : 0;
+    float* xb = copy_x ? t_x.get(static_cast<std::size_t>(g.cin * xs)) : nullptr;
+    const int64_t ds_max = uncrowded_stride(B * OW);
+    float* db = proj ? t_d.get(static_cast<std::size_t>(mid * ds_max)) : nullptr;
     int64_t toff[64];
     const int64_t ktaps[3] = {1, k, k}, kdil[3] = {1, 1, 1};
 #if defined(_OPENMP)
@@ -153,9 +161,17 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
                            sizeof(float) * static_cast<std::size_t>(keep * W));
           new_lo = lo + keep;
         }
-        if (expand && hi > new_lo)
-          detail::fused_gemm_run(Aa, mid, g.cin, x + new_lo * W, g.cin * HW - new_lo * W, HW, (hi - new_lo) * W, ba,
-                                 acta, hb, cap * W, (new_lo - lo) * W);
+        if (expand && hi > new_lo) {
+          const int64_t nq = (hi - new_lo) * W;
+          if (copy_x) {
+            for (int64_t c = 0; c < g.cin; ++c)
+              std::memcpy(xb + c * xs, x + c * HW + new_lo * W, sizeof(float) * static_cast<std::size_t>(nq));
+            detail::fused_gemm_run(Aa, mid, g.cin, xb, g.cin * xs, xs, nq, ba, acta, hb, cap * W, (new_lo - lo) * W);
+          } else {
+            detail::fused_gemm_run(Aa, mid, g.cin, x + new_lo * W, g.cin * HW - new_lo * W, HW, nq, ba, acta, hb,
+                                   cap * W, (new_lo - lo) * W);
+          }
+        }
         have_lo = lo, have_hi = std::max(hi, lo);
         // Depthwise over the band: phase buffer rows for outputs [o0, o1).
         PhaseBuffer b;
@@ -165,17 +181,18 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         b.Lc[1] = std::min(n_out + reach, Lc1_full - o0), b.Lc[2] = Lc2;
         b.org[1] = o0 * s;
         phase_tap_offsets(ktaps, kdil, b, toff);
+        const int64_t ds = rows_crowd_l1(n_out * OW, mid) ? uncrowded_stride(n_out * OW) : n_out * OW;
         const int64_t plane = b.plane();
         std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
         for (int64_t c = 0; c < mid; ++c) {
           // Rows [lo, hi) of channel c: the expanded band, or x itself.
           fill_phase_rows(expand ? hb + c * cap * W : x + c * HW + lo * W, b, pb, 0, b.rows_per_channel());
-          float* dst = proj ? db + c * n_out * OW : y + (c * OH + o0) * OW;
+          float* dst = proj ? db + c * ds : y + (c * OH + o0) * OW;
           detail::DwChannel ch{pb, toff, wb + c * ntap, ntap, bb ? bb[c] : 0.0f, dst, n_out, OW, Lc2};
           with_activation(actb, ch);
         }
         if (!proj) continue;
-        detail::fused_gemm_run(Ac, proj->cout, mid, db, mid * n_out * OW, n_out * OW, n_out * OW, proj->bias,
+        detail::fused_gemm_run(Ac, proj->cout, mid, db, mid * ds, ds, n_out * OW, proj->bias,
                                proj->act, proj->z, OH * OW, o0 * OW);
         if (proj->residual)
           for (int64_t co = 0; co < proj->cout; ++co) {

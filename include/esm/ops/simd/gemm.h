@@ -123,6 +123,34 @@ struct GemmConv {
 
 inline int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
+// Whether K rows of B, `stride` floats apart and read in place, crowd the
+// L1 data cache: its sets repeat every 4 KiB (64 sets of 64-byte lines on
+// every x86 kind in bench/RESULTS.md), so rows whose starts fall into fewer
+// than 4 distinct line slots modulo 4 KiB compete for the same few sets'
+// ways and evict each other between the weight panels that reuse them.
+// Planes of 192x624 floats (a multiple of 4 KiB) cost 20-35% in 1x1 GEMMs
+// with K = 16..96 on a Zen 3 against a stride 16 floats longer; 96x312
+// planes (4 slots) cost nothing measurable (RESULTS.md, 2026-12-22, Zen 3).
+inline bool rows_crowd_l1(int64_t stride, int64_t K) {
+  if (K <= 8) return false;
+  constexpr int64_t kPeriod = 1024, kSlot = 16;  // floats: 4 KiB, one 64-byte line
+  bool seen[kPeriod / kSlot] = {};
+  int distinct = 0;
+  for (int64_t k = 0; k < std::min<int64_t>(K, kPeriod / kSlot); ++k) {
+    const int64_t slot = (k * stride) % kPeriod / kSlot;
+    if (!seen[slot]) seen[slot] = true, ++distinct;
+  }
+  return distinct < 4;
+}
+
+// The smallest row stride >= n, a multiple of 16 floats, whose rows do not
+// crowd the L1 (rows_crowd_l1) for any K: for a buffer the caller lays out.
+inline int64_t uncrowded_stride(int64_t n) {
+  int64_t s = ceil_div(std::max<int64_t>(n, 1), 16) * 16;
+  while (rows_crowd_l1(s, 64)) s += 16;
+  return s;
+}
+
 // Floats of packed weights for an M x K matrix.
 inline int64_t packed_weights_size(int64_t M, int64_t K) { return ceil_div(M, kMR) * kMR * std::max<int64_t>(K, 1); }
 
