@@ -800,3 +800,44 @@ TEST_CASE("fast paths: which row strides crowd the L1 (gemm.h rows_crowd_l1)") {
     CHECK_FALSE(ops::simd::rows_crowd_l1(s, 1000));
   }
 }
+
+TEST_CASE("fast 1x1 conv: crowded planes copied in chunks give the in-place bits") {
+  // Planes a multiple of 4 KiB (rows_crowd_l1): conv_pointwise_copied (the
+  // default on one thread) in one chunk or several (at most
+  // kMaxPhaseBufferFloatsOneThread floats each), tails not a multiple of the
+  // tile width, on one thread and on a team.
+  const std::vector<Case> cases = {
+      c2("1x1 16->24 32x64", 1, 16, 24, 32, 64, 1, 1, {1, 1}, {0, 0}, 1, Activation::ReLU6),
+      c2("1x1 12->40 128x256 (chunks)", 1, 12, 40, 128, 256, 1, 1, {1, 1}, {0, 0}, 1, Activation::SiLU),
+      c2("1x1 96->32 64x64 (chunks)", 1, 96, 32, 64, 64, 1, 1, {1, 1}, {0, 0}, 1, Activation::None),
+      c2("1x1 9->3 16x32 no bias", 1, 9, 3, 16, 32, 1, 1, {1, 1}, {0, 0}, 1, Activation::GELU, false),
+  };
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    for (const Case& c : cases) {
+      CAPTURE(threads);
+      CAPTURE(c.name);
+      const Inputs in = make_inputs(c, 31);
+      const esm::ops::detail::ConvGeom g = geom_of(c);
+      REQUIRE(ops::simd::rows_crowd_l1(g.in[1] * g.in[2], g.cin));
+      const Shape s = out_shape(c);
+      Tensor want = Tensor::zeros(s);
+      run_ref(c, in.x, in.w, c.bias ? &in.b : nullptr, want);
+      const float* b = c.bias ? in.b.data<float>() : nullptr;
+      esm_test::Guarded copied(s), in_place(s);
+      esm_test::Guarded by_default(s);
+      ops::simd::conv_pointwise_copied(in.x.data<float>(), in.w.data<float>(), b, copied.t.data<float>(), g.cin,
+                                       g.cout, g.in[1] * g.in[2], c.act);
+      ops::simd::conv_pointwise(in.x.data<float>(), in.w.data<float>(), b, in_place.t.data<float>(), g, c.act, false);
+      ops::simd::conv_pointwise(in.x.data<float>(), in.w.data<float>(), b, by_default.t.data<float>(), g, c.act);
+      CHECK(copied.intact());
+      CHECK(in_place.intact());
+      CHECK(by_default.intact());
+      const std::size_t bytes = sizeof(float) * std::size_t(want.numel());
+      CHECK(std::memcmp(copied.t.data<float>(), in_place.t.data<float>(), bytes) == 0);
+      CHECK(std::memcmp(by_default.t.data<float>(), in_place.t.data<float>(), bytes) == 0);
+      ESM_CHECK_CLOSE(copied.t, want, kFastRtol, kFastAtol, c.name);
+    }
+  }
+  esm::set_num_threads(2);
+}

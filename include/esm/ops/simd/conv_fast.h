@@ -139,15 +139,32 @@ inline Scratch& scratch_weights() {
 
 }  // namespace detail
 
+inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
+                                  int64_t cout, int64_t P, Activation act);
+
 // 1x1(x1) kernel, stride 1: a plain GEMM per image and group on x as it is
 // (no copy). With padding (ESM's dm*.3: 1x1 pad 1) the GEMM writes the
 // interior and the border, where the kernel only sees zeros, is act(bias).
+// On one thread (one in all, or a paired run's branch), for one image, one
+// group, no padding and channel planes whose rows would crowd the L1
+// (rows_crowd_l1: planes a multiple of 4 KiB, as 192x624), x is copied in
+// chunks with a longer channel stride instead (conv_pointwise_copied),
+// unless copy_crowded is false (the bits are the same either way). Measured
+// on a Zen 3 (same-process A/B, same output buffer, min of 20): 0.60-0.91
+// of the in-place time on one thread (16->64, 16->96, 32->32, 96->32 at
+// 192x624; 16->16 at 384x1248), but 1.0-1.3x on two threads, which
+// therefore stay in place.
 inline void conv_pointwise(const float* x, const float* w, const float* bias, float* y,
-                           const ::esm::ops::detail::ConvGeom& g, Activation act) {
+                           const ::esm::ops::detail::ConvGeom& g, Activation act, bool copy_crowded = true) {
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t P = g.in[0] * g.in[1] * g.in[2];
   const int64_t K = cin_g;
   const bool padded = g.pad[0] > 0 || g.pad[1] > 0 || g.pad[2] > 0;
+  const bool one_thread = num_threads() <= 1 || in_parallel();
+  if (copy_crowded && one_thread && !padded && g.n == 1 && G == 1 && rows_crowd_l1(P, K)) {
+    conv_pointwise_copied(x, w, bias, y, g.cin, g.cout, P, act);
+    return;
+  }
   const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
   float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
   GemmConv& c = GemmConv::workspace(0);  // this thread's, reused: no allocation in steady state
@@ -227,6 +244,37 @@ inline int64_t phase_buffer_cap(const ::esm::ops::detail::ConvGeom& g, int64_t m
   const bool two_d = phase_chunk_dim(g) == 1;
   const bool one_thread = num_threads() <= 1 || in_parallel();
   return two_d && one_thread ? std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread) : max_buffer_floats;
+}
+
+// conv_pointwise on x [1, cin, P] with crowded planes: chunks of q positions
+// (at most kMaxPhaseBufferFloatsOneThread floats of copy, so that a chunk is
+// still in L2 when the GEMM reads it), each copied with an uncrowded channel
+// stride in the GEMM's prep loop and then multiplied. Every output is the
+// same sum in the same order as in place. Correct on any thread count.
+inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
+                                  int64_t cout, int64_t P, Activation act) {
+  const int64_t K = cin, panels = ceil_div(cout, kMR);
+  const int64_t cap = kMaxPhaseBufferFloatsOneThread;
+  const int64_t Q = std::min(P, std::max<int64_t>(kNR, cap / K / kNR * kNR));  // positions per chunk
+  const int64_t Qs = uncrowded_stride(Q);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(packed_weights_size(cout, K)));
+  float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(K * Qs));
+  for (int64_t q0 = 0; q0 < P; q0 += Q) {
+    const int64_t nq = std::min(Q, P - q0);
+    // Columns a tile computes past nq (and drops) read zeros, not stale floats.
+    const int64_t tail = std::min(Qs, ceil_div(nq, kNR) * kNR) - nq;
+    GemmConv& c = GemmConv::workspace(0);  // this thread's, reused
+    setup_flat_gemm(c, Ap, cout, K, buf, K * Qs, Qs, nq, bias, act, y, P, q0);
+    const int64_t npack = q0 == 0 ? panels : 0;
+    run_gemm_conv(c, K + npack, [&](int64_t i) {
+      if (i < K) {
+        std::memcpy(buf + i * Qs, x + i * P + q0, sizeof(float) * static_cast<std::size_t>(nq));
+        std::memset(buf + i * Qs + nq, 0, sizeof(float) * static_cast<std::size_t>(tail));
+        return;
+      }
+      pack_panel(Ap, cout, K, i - K, [&](int64_t m, int64_t k) { return w[m * K + k]; });
+    });
+  }
 }
 
 // How a forward conv's phase-split input copy is chunked: along depth for
