@@ -12,8 +12,8 @@
 //
 // Activation accuracy of the SIMD epilogue against the scalar specification
 // (esm::apply_activation), measured over [-12, 12] in steps of 1e-5:
-//   GELU:  |simd - scalar| <= 4.8e-7 absolute (<= ~1 ulp for |x| >= 1);
-//          erf itself (xsimd::erf) within 8.8e-8 of the exact erf
+//   GELU:  |simd - scalar| <= 4.8e-7 absolute (<= ~2 ulp for |x| >= 1);
+//          erf itself (v_erf, A&S 7.1.26) within 5.0e-7 of the exact erf
 //   SiLU, Sigmoid: relative error <= 2.3e-7 (xsimd::exp)
 //   None, ReLU, ReLU6: exact.
 // tests/test_ops_fast.cpp re-measures these bounds.
@@ -100,8 +100,27 @@ ESM_ALWAYS_INLINE vf v_relu(const vf& x) { return xsimd::max(x, vf(0.0f)); }
 // min/max order chosen so that NaN behaves like the scalar relu6 (NaN -> 6 or 0 is
 // irrelevant for finite inputs; finite inputs are exact).
 ESM_ALWAYS_INLINE vf v_relu6(const vf& x) { return xsimd::min(xsimd::max(x, vf(0.0f)), vf(6.0f)); }
+// erf by Abramowitz & Stegun 7.1.26 (Handbook of Mathematical Functions,
+// 1964): erf(|z|) = 1 - t (a1 + t (a2 + t (a3 + t (a4 + t a5)))) e^(-z^2),
+// t = 1 / (1 + p |z|), |error| <= 1.5e-7 in exact arithmetic, 5.0e-7 in
+// float32 (the 1 - ... cancels for small |z|). One branch-free formula with
+// one division and one exp: xsimd::erf evaluates two kernels, two
+// polynomial ratios and branches on the vector's mix. Inside GELU it is as
+// accurate (4.8e-7 absolute against the scalar specification) and S-gwc
+// spends ~20 ms of ~220 ms in GELU epilogues with xsimd::erf
+// (bench/RESULTS.md, 2026-12-22, Zen 3).
+ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
+  const vf az = xsimd::abs(z);
+  const vf t = vf(1.0f) / xsimd::fma(vf(0.3275911f), az, vf(1.0f));
+  vf p = xsimd::fma(vf(1.061405429f), t, vf(-1.453152027f));
+  p = xsimd::fma(p, t, vf(1.421413741f));
+  p = xsimd::fma(p, t, vf(-0.284496736f));
+  p = xsimd::fma(p, t, vf(0.254829592f));
+  const vf r = xsimd::fnma(p * t, xsimd::exp(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
+  return xsimd::select(z < vf(0.0f), -r, r);
+}
 ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
-  return vf(0.5f) * x * (vf(1.0f) + xsimd::erf(x * vf(0.70710678118654752f)));
+  return vf(0.5f) * x * (vf(1.0f) + v_erf(x * vf(0.70710678118654752f)));
 }
 ESM_ALWAYS_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + xsimd::exp(-x)); }
 ESM_ALWAYS_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + xsimd::exp(-x)); }
