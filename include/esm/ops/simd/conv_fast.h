@@ -137,6 +137,11 @@ inline Scratch& scratch_weights() {
   return s;
 }
 
+// Whether a conv called now runs on one thread: one thread in all, or
+// inside a parallel region (a paired run's branch), where nested regions
+// are inactive.
+inline bool on_one_thread() { return num_threads() <= 1 || in_parallel(); }
+
 }  // namespace detail
 
 inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
@@ -160,8 +165,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   const int64_t P = g.in[0] * g.in[1] * g.in[2];
   const int64_t K = cin_g;
   const bool padded = g.pad[0] > 0 || g.pad[1] > 0 || g.pad[2] > 0;
-  const bool one_thread = num_threads() <= 1 || in_parallel();
-  if (copy_crowded && one_thread && !padded && g.n == 1 && G == 1 && rows_crowd_l1(P, K)) {
+  if (copy_crowded && detail::on_one_thread() && !padded && g.n == 1 && G == 1 && rows_crowd_l1(P, K)) {
     conv_pointwise_copied(x, w, bias, y, g.cin, g.cout, P, act);
     return;
   }
@@ -242,8 +246,8 @@ inline int phase_chunk_dim(const ::esm::ops::detail::ConvGeom& g) { return g.out
 
 inline int64_t phase_buffer_cap(const ::esm::ops::detail::ConvGeom& g, int64_t max_buffer_floats) {
   const bool two_d = phase_chunk_dim(g) == 1;
-  const bool one_thread = num_threads() <= 1 || in_parallel();
-  return two_d && one_thread ? std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread) : max_buffer_floats;
+  return two_d && detail::on_one_thread() ? std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread)
+                                          : max_buffer_floats;
 }
 
 // conv_pointwise on x [1, cin, P] with crowded planes: chunks of q positions
