@@ -265,15 +265,13 @@ inline void conv_pointwise_copied(const float* x, const float* w, const float* b
   float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(K * Qs));
   for (int64_t q0 = 0; q0 < P; q0 += Q) {
     const int64_t nq = std::min(Q, P - q0);
-    // Columns a tile computes past nq (and drops) read zeros, not stale floats.
-    const int64_t tail = std::min(Qs, ceil_div(nq, kNR) * kNR) - nq;
     GemmConv& c = GemmConv::workspace(0);  // this thread's, reused
     setup_flat_gemm(c, Ap, cout, K, buf, K * Qs, Qs, nq, bias, act, y, P, q0);
     const int64_t npack = q0 == 0 ? panels : 0;
     run_gemm_conv(c, K + npack, [&](int64_t i) {
       if (i < K) {
         std::memcpy(buf + i * Qs, x + i * P + q0, sizeof(float) * static_cast<std::size_t>(nq));
-        std::memset(buf + i * Qs + nq, 0, sizeof(float) * static_cast<std::size_t>(tail));
+        zero_tile_tails(buf + i * Qs, 1, Qs, nq);
         return;
       }
       pack_panel(Ap, cout, K, i - K, [&](int64_t m, int64_t k) { return w[m * K + k]; });

@@ -166,6 +166,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
           if (copy_x) {
             for (int64_t c = 0; c < g.cin; ++c)
               std::memcpy(xb + c * xs, x + c * HW + new_lo * W, sizeof(float) * static_cast<std::size_t>(nq));
+            zero_tile_tails(xb, g.cin, xs, nq);
             detail::fused_gemm_run(Aa, mid, g.cin, xb, g.cin * xs, xs, nq, ba, acta, hb, cap * W, (new_lo - lo) * W);
           } else {
             detail::fused_gemm_run(Aa, mid, g.cin, x + new_lo * W, g.cin * HW - new_lo * W, HW, nq, ba, acta, hb,
@@ -192,6 +193,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
           with_activation(actb, ch);
         }
         if (!proj) continue;
+        zero_tile_tails(db, mid, ds, n_out * OW);  // nothing to do unless ds was lengthened
         detail::fused_gemm_run(Ac, proj->cout, mid, db, mid * ds, ds, n_out * OW, proj->bias,
                                proj->act, proj->z, OH * OW, o0 * OW);
         if (proj->residual)

@@ -151,6 +151,17 @@ inline int64_t uncrowded_stride(int64_t n) {
   return s;
 }
 
+// For a buffer that a GEMM reads in place, `rows` rows `stride` floats apart
+// with the first n floats of each written: zeroes each row's columns
+// [n, min(stride, n rounded up to kNR)), which the last q tile computes and
+// drops, so that they read zeros, not stale or never-written floats.
+inline void zero_tile_tails(float* buf, int64_t rows, int64_t stride, int64_t n) {
+  const int64_t tail = std::min(stride, ceil_div(n, kNR) * kNR) - n;
+  if (tail <= 0) return;
+  for (int64_t r = 0; r < rows; ++r)
+    std::memset(buf + r * stride + n, 0, sizeof(float) * static_cast<std::size_t>(tail));
+}
+
 // Floats of packed weights for an M x K matrix.
 inline int64_t packed_weights_size(int64_t M, int64_t K) { return ceil_div(M, kMR) * kMR * std::max<int64_t>(K, 1); }
 
