@@ -32,9 +32,10 @@
 // volume, aggregation, ESM): after the timed runs, `runs` more runs with an
 // esm::Profiler set on the model (Model::set_profiler -> RunContext::profiler;
 // the stages are the ones EsmStereoNet::forward times, see core/profile.h),
-// each followed by an unprofiled run. Printed: each stage's median, its
-// convolution time and GMACs, the profiled and the interleaved unprofiled
-// medians (so the profiler's own cost is visible). --layers adds the
+// each followed by an unprofiled run, all of them unpaired (one untimed
+// profiled run first, so that the arena plans for that order). Printed:
+// each stage's median, its convolution time and GMACs, the profiled and the
+// interleaved unprofiled medians (so the profiler's own cost is visible). --layers adds the
 // per-layer table; --no-stages skips the breakdown.
 //
 // --serve (for bench/compare_peers.py, which interleaves esm with other
@@ -257,6 +258,18 @@ void run_stages(esm::Model& model, const esm::Tensor& left, const esm::Tensor& r
   std::map<std::string, double> before;
   // Profiled runs alternate with unprofiled ones, so that the profiler's own
   // cost (and load drifting on a shared machine) shows in the two medians.
+  // Both kinds run unpaired (profiled runs always do, EsmStereoNet::pairs):
+  // a paired run asks the arena for other tensors in another order, so
+  // alternating it with unpaired runs made every run miss the arena's plan
+  // and fault its largest tensors in afresh (S-gwc: ~12k page faults per
+  // run, 8 ms on the 15 MB output of upsampling4.0 alone). One untimed
+  // profiled run first lets the arena plan for the unpaired order.
+  const bool paired = model.pair_parallel();
+  model.set_pair_parallel(false);
+  model.set_profiler(&prof);
+  model.infer_tensor(left, right);
+  model.set_profiler(nullptr);
+  prof.reset();
   std::vector<double> total, plain;
   for (int i = 0; i < runs; ++i) {
     model.set_profiler(&prof);
@@ -273,8 +286,9 @@ void run_stages(esm::Model& model, const esm::Tensor& left, const esm::Tensor& r
     model.infer_tensor(left, right);
     plain.push_back(ms_since(t0));
   }
+  model.set_pair_parallel(paired);
   std::printf("\nstage breakdown (esm::Profiler via RunContext; median of %d profiled runs, each followed by an "
-              "unprofiled one)\n", runs);
+              "unprofiled one; all unpaired)\n", runs);
   std::printf("  %-32s %10s %7s %10s %10s\n", "stage", "ms", "%", "conv ms", "GMAC");
   double sum = 0;
   std::map<std::string, double> med;
@@ -290,7 +304,7 @@ void run_stages(esm::Model& model, const esm::Tensor& left, const esm::Tensor& r
   const double other = std::max(0.0, whole - sum);
   std::printf("  %-32s %10.3f %6.1f%%\n", "other (outside the four stages)", other, whole > 0 ? 100.0 * other / whole : 0.0);
   std::printf("  %-32s %10.3f          (profiled-run median; interleaved unprofiled median %.3f ms, timed runs "
-              "above %.3f ms)\n", "total", whole, median(plain), whole_median);
+              "above %.3f ms, paired where on)\n", "total", whole, median(plain), whole_median);
   auto get = [&](const char* n) { return med.count(n) ? med[n] : 0.0; };
   std::printf("stages_ms features=%.3f cost_volume=%.3f aggregation=%.3f esm=%.3f\n", get(esm::kStageFeatures),
               get(esm::kStageCostVolume), get(esm::kStageAggregation), get(esm::kStageEsm));
@@ -312,7 +326,7 @@ const char* kUsage =
     "OpenMP's idle spinning (GOMP_SPINCOUNT=5000, KMP_BLOCKTIME=0) and re-executes itself once;\n"
     "set OMP_WAIT_POLICY=PASSIVE on cores shared with other busy programs, ACTIVE on dedicated ones.\n"
     "With --threads 2 the two images' feature branches run side by side (esm::Model::set_pair_parallel;\n"
-    "ESM_PAIR_PARALLEL=0 turns it off; the stage breakdown's profiled runs stay unpaired).\n";
+    "ESM_PAIR_PARALLEL=0 turns it off; the stage breakdown's runs are all unpaired).\n";
 
 }  // namespace
 
