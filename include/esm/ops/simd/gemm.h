@@ -24,8 +24,15 @@
 // (GemmOrder). Bias + activation are applied in registers before the single
 // store of each output (fused epilogue).
 //
-// The B rows are read in place (packing each tile measured slower); the
-// next tile's output lines are prefetched for writing. Per task the output
+// Where B's rows overlap (a 3x3 conv: the taps of one input row are
+// neighbouring offsets, so a tile's Cin*KH rows of ~kNR+KW floats serve all
+// its K rows) they are read in place: a packed K x kNR copy would triple the
+// tile's L1 footprint (measured 2-16% slower). Where no two rows overlap
+// (1x1 convs, plain GEMMs: K streams a plane apart, each row read at its
+// own offset) a tile that feeds many weight panels has its first panel
+// write the B vectors it loads into a contiguous copy, which the other
+// panels read (see kPackMinPanels). The next tile's output lines are
+// prefetched for writing. Per task the output
 // slices (3-d depth) are the outer loop, then the stride phases, then the q
 // tiles, so a 3-d conv re-reads each input slice from L2 for its KD output
 // slices and a transposed conv its input region for all phases.
@@ -43,6 +50,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <vector>
 
@@ -193,6 +201,24 @@ struct TileSeg {
 #ifndef ESM_GEMM_PREFETCH
 #define ESM_GEMM_PREFETCH 1
 #endif
+// Tiles outer, a q tile whose B rows are all at least kNR floats apart,
+// with K >= kPackMinK and at least kPackMinPanels weight panels in its task,
+// runs its first panel on the rows in place while copying them into one
+// contiguous K x kNR panel (run_tile_packing), and its other panels on the
+// copy: their loads are then one sequential stream instead of K rows a
+// plane apart, with no per-k offset lookup. Same bits (the same values in
+// the same order). Same-process A/B, 2-core AMD EPYC (Zen 3, AVX2), min of
+// 10 alternating calls: the 1x1 convs of S/M/L with >= 8 panels took
+// 0.66-0.95 of the time on one thread and 0.74-0.91 on two (cache-warm
+// inputs), 0.79-1.0 with the caches flushed between calls; ties (0.97-1.06)
+// at 4-6 panels or K = 8, hence the limits. Inside the networks (profiled,
+// 8 alternating rounds): M's pw/pwl convs median 0.93 (pwl 0.76-0.92),
+// depthwise convs (untouched) 1.00. ESM_GEMM_PACK_TILES=0 turns it off.
+// AVX-512 machines were not measured.
+#ifndef ESM_GEMM_PACK_TILES
+#define ESM_GEMM_PACK_TILES 1
+#endif
+constexpr int64_t kPackMinPanels = 8, kPackMinK = 16;
 #define ESM_PRAGMA_(x) _Pragma(#x)
 #if defined(__GNUC__) && !defined(__clang__)
 #define ESM_GCC_UNROLL(n) ESM_PRAGMA_(GCC unroll n)
@@ -301,6 +327,34 @@ inline void run_tile(int64_t K, const float* A, const float* B, const int64_t* k
   with_activation(act, TileStore<R>{c, bias, y, ldy, seg, nseg, direct, ystep});
 }
 
+// As run_tile for a full panel reading B in place (koff), and also writing
+// every B vector it loads to bp (row k at bp + k*kNR): the copy the tile's
+// later panels read (run_gemm_conv). Its loads are the ones the FMAs wait
+// on anyway, so the copy costs the stores only.
+inline void run_tile_packing(int64_t K, const float* A, const float* B, const int64_t* koff, float* bp,
+                             const float* bias, Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg,
+                             bool direct, int64_t ystep) {
+  vf c[kMR][kNV];
+  for (int r = 0; r < kMR; ++r)
+    for (int v = 0; v < kNV; ++v) c[r][v] = vzero();
+  ESM_GCC_UNROLL(ESM_KUNROLL)
+  for (int64_t k = 0; k < K; ++k) {
+    const float* b = B + koff[k];
+    float* ESM_RESTRICT d = bp + k * kNR;
+    vf bv[kNV];
+    for (int v = 0; v < kNV; ++v) {
+      bv[v] = vload(b + v * kW);
+      vstore(d + v * kW, bv[v]);
+    }
+    const float* a = A + k * kMR;
+    for (int r = 0; r < kMR; ++r) {
+      const vf ar = vset(a[r]);
+      for (int v = 0; v < kNV; ++v) c[r][v] = vfma(ar, bv[v], c[r][v]);
+    }
+  }
+  with_activation(act, TileStore<kMR>{c, bias, y, ldy, seg, nseg, direct, ystep});
+}
+
 // Dispatches the runtime row count (1..kMR) of a weight panel to run_tile<R>.
 template <int R = 1>
 inline void run_tile_rows(int rows, int64_t K, const float* A, const float* B, const int64_t* koff,
@@ -352,11 +406,16 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   std::vector<int64_t>& tiles_of = tl_tiles_of;
   std::vector<int64_t>& koff_max = tl_koff_max;
   std::vector<GemmTask>& tasks = tl_tasks;
+  thread_local std::vector<char> tl_apart;
+  std::vector<char>& apart = tl_apart;
   tiles_of.assign(c.num_phases, 0);
   koff_max.assign(c.num_phases, 0);
+  apart.assign(c.num_phases, 1);
   for (std::size_t i = 0; i < c.num_phases; ++i) {
     const GemmPhase& P = c.phases[i];
     for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
+    for (std::size_t k = 1; k < P.koff.size(); ++k)
+      if (std::abs(P.koff[k] - P.koff[k - 1]) < kNR) apart[i] = 0;
     k_max = std::max(k_max, P.K);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
@@ -468,9 +527,9 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             }
             if (nseg == 0) return false;
             direct = nseg == 1 && seg[0].len == kNR && c.sw == 1;
-            // B rows are read in place (measured faster than packing each
-            // tile: one tile's rows stay in L1/L2 for all weight panels); a
-            // tile that would read past the end of the buffer is copied.
+            // B rows are read in place (a copy for the later panels may be
+            // made below); a tile that would read past the end of the
+            // buffer is copied here.
             Bt = B0 + q0;
             ko = P.koff.data();
             if (P.K > 0 && xoff + q0 + koff_max[static_cast<std::size_t>(ph)] + kNR > c.x_len) {
@@ -513,7 +572,17 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
                 for (int v = 0; v < kNV; ++v) __builtin_prefetch(Bn + ko[k] + v * kW, 0, 2);
             }
 #endif
-            for (int64_t p = T.p0; p < T.p1; ++p) tile_panel(p, nseg, direct, Bt, ko);
+            int64_t p = T.p0;
+            if (ESM_GEMM_PACK_TILES && ko && apart[static_cast<std::size_t>(ph)] && P.K >= detail::kPackMinK &&
+                T.p1 - T.p0 >= detail::kPackMinPanels && c.cout_g - p * kMR >= kMR) {
+              float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
+              detail::run_tile_packing(P.K, Ag + p * P.K * kMR, Bt, ko, bp, bias_g ? bias_g + p * kMR : nullptr, c.act,
+                                       yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
+              Bt = bp;
+              ko = nullptr;
+              ++p;
+            }
+            for (; p < T.p1; ++p) tile_panel(p, nseg, direct, Bt, ko);
           }
         }
       }
