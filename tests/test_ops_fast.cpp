@@ -801,6 +801,48 @@ TEST_CASE("fast paths: which row strides crowd the L1 (gemm.h rows_crowd_l1)") {
   }
 }
 
+TEST_CASE("fast conv2d: a team with two or more 1 MiB chunks per thread hands each thread whole chunks") {
+  // 16 x 302 x 259 padded floats (4.9 MB): five one-thread chunks, so on a
+  // team of two each thread copies and multiplies whole chunks
+  // (kConvTeamChunks); with team_chunks = false the team shares one large
+  // chunk as before. Same bits as one thread, the reference's result.
+  const int saved = esm::num_threads();
+  const Case c = c2("3x3 16->24 300x257", 1, 16, 24, 300, 257, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU);
+  const Case s2 = c2("3x3 s2 3->16 800x601", 1, 3, 16, 800, 601, 3, 3, {2, 2}, {1, 1}, 1, Activation::ReLU6);
+  const int64_t small = ops::simd::kMaxPhaseBufferFloatsOneThread;
+  for (const Case& cc : {c, s2}) {
+    CAPTURE(cc.name);
+    const Inputs in = make_inputs(cc, 7);
+    Tensor want = Tensor::zeros(out_shape(cc));
+    run_ref(cc, in.x, in.w, &in.b, want);
+    const esm::ops::detail::ConvGeom g = geom_of(cc);
+    auto run = [&](int threads, bool team_chunks, std::size_t* scratch) {
+      Tensor y = Tensor::zeros(out_shape(cc));
+      std::thread t([&] {  // a fresh thread: its scratch shows what this call used
+        esm::set_num_threads(threads);
+        ops::simd::conv_forward_gemm(in.x.data<float>(), in.w.data<float>(), in.b.data<float>(), y.data<float>(), g,
+                                     cc.act, ops::simd::kMaxPhaseBufferFloats, team_chunks);
+        *scratch = ops::simd::detail::scratch_buffer().capacity();
+      });
+      t.join();
+      return y;
+    };
+    std::size_t s1 = 0, s_team = 0, s_shared = 0;
+    const Tensor y1 = run(1, true, &s1), y_team = run(2, true, &s_team), y_shared = run(2, false, &s_shared);
+    CHECK(identical(y1, y_team));
+    CHECK(identical(y1, y_shared));
+    ESM_CHECK_CLOSE(y1, want, kFastRtol, kFastAtol, cc.name);
+    CHECK(s1 > 0);
+    CHECK(s1 <= std::size_t(small + 4096));
+    CHECK(s_team > 0);
+    CHECK(s_team <= std::size_t(small + 4096));  // one chunk (plus slack), not the whole input
+#if defined(_OPENMP)
+    CHECK(s_shared >= std::size_t(3 * small));  // the team's shared chunk: the whole input
+#endif
+  }
+  esm::set_num_threads(saved);
+}
+
 TEST_CASE("fast 1x1 conv: crowded planes copied in chunks give the in-place bits") {
   // Planes a multiple of 4 KiB (rows_crowd_l1): conv_pointwise_copied (the
   // default on one thread) in one chunk or several (at most

@@ -233,12 +233,27 @@ constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 // 1 MiB instead: it reads each chunk right after copying it, so the copy is
 // still in L2. Measured (2-core AMD EPYC, one thread, min of 30 interleaved
 // runs): 3-8% faster on the S/M/L convs at 1/1 and 1/2 of KITTI size, the
-// same bits (every output's sum is formed in the same order). With a team
-// the chunks stay large: each chunk is one parallel region with a barrier
-// after its copy, and 2 MiB chunks measured up to 13% slower on two threads.
-// 3-d convs keep the large chunks (smaller ones re-read more of their
+// same bits (every output's sum is formed in the same order). A team shares
+// a chunk only where there are fewer than two such chunks per thread (then
+// the chunk is large: one parallel region with a barrier after its copy;
+// 2 MiB shared chunks had measured up to 13% slower on two threads than
+// 8 MiB ones); otherwise each thread takes whole 1 MiB chunks
+// (kConvTeamChunks). 3-d convs keep the large chunks (smaller ones re-read more of their
 // KD-deep input windows: 1.2-1.56x slower at 2 MiB, bench/RESULTS.md).
 constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
+
+// On a team, a 2-d conv (Cout > 1) with at least two such chunks per thread
+// hands each thread whole chunks instead (conv_forward_gemm, dynamic
+// schedule): copy and GEMM of a chunk on one core, no barrier between them.
+// False: the team shares each large chunk's copy and then its GEMM.
+// Same-process A/B on the 2-core Zen 3, two threads, min of 10 alternating
+// calls with the caches flushed before each (as in the network, where an
+// input comes from an earlier layer): per-thread / shared 0.72-0.88 for the
+// stems (3->16, 3->32 s2 @384x1248; 16->24 s2 @192x624), 16->16 and 8->16
+// at 384x1248 and 48->16 at 192x624; 0.95-1.07 (no change) for the rest.
+// Inside S (profiled, unpaired, 10 alternating rounds): stems 0.85-0.89,
+// convolution time 0.966 against 0.979 for a control that changed nothing.
+constexpr bool kConvTeamChunks = true;
 
 // The dimension a conv's phase-split copy is chunked along: depth (0) for a
 // 3-d conv with more than one output slice, rows (1) otherwise (2-d convs).
@@ -373,18 +388,85 @@ inline void conv_one_output_channel(const float* x, const float* w, const float*
                                     float* buf, int64_t nfill, const PhaseChunks& pc, int64_t o0, int64_t n_out);
 }  // namespace detail
 
+namespace detail {
+// Sets `c` (a cleared workspace) up for the chunk [o0, o0 + n_out) along cd
+// of a forward conv, its input in phase buffer `buf` (layout b, x_len floats
+// readable) and its packed weights at Ap (gstride floats per group).
+inline void setup_phase_gemm(GemmConv& c, const ::esm::ops::detail::ConvGeom& g, const PhaseBuffer& b, int cd,
+                             int64_t o0, int64_t n_out, const float* buf, int64_t x_len, const float* Ap,
+                             int64_t gstride, const float* bias, Activation act, float* y) {
+  const int64_t cin_g = g.cin / g.groups, K = cin_g * g.k[0] * g.k[1] * g.k[2];
+  c.N = g.n, c.G = g.groups, c.cout_g = g.cout / g.groups;
+  c.X = buf;
+  c.x_len = x_len;
+  c.x_block = cin_g * b.plane();
+  c.slice = b.Lc[1] * b.Lc[2];
+  c.row = b.Lc[2];
+  c.Y = y;
+  c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
+  c.bias = bias;
+  c.act = act;
+  GemmPhase& ph = c.add_phase();
+  ph.K = K;
+  ph.koff.resize(static_cast<std::size_t>(K));
+  channel_tap_offsets(g, b, cin_g, ph.koff.data());
+  ph.A = Ap;
+  ph.a_group_stride = gstride;
+  const ChunkGrid cg = chunk_grid(g, cd, o0, n_out);
+  ph.UD = cg.UD, ph.UH = cg.UH, ph.UW = cg.UW;
+  ph.rd = cg.rd, ph.rh = cg.rh;
+}
+}  // namespace detail
+
 inline void conv_forward_gemm(const float* x, const float* w, const float* bias, float* y,
                               const ::esm::ops::detail::ConvGeom& g, Activation act,
-                              int64_t max_buffer_floats = kMaxPhaseBufferFloats) {
+                              int64_t max_buffer_floats = kMaxPhaseBufferFloats,
+                              bool team_chunks = kConvTeamChunks) {
   const int64_t G = g.groups, cin_g = g.cin / G, cout_g = g.cout / G;
   const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = cin_g * KK;
   const int64_t planes = g.n * g.cin;
+  const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
+  // A team on a 2-d conv too large for one L2-sized chunk: each thread takes
+  // whole chunks of output rows (dynamic), copies its chunk's input window
+  // and runs the GEMM on it alone, so the copy is still in its core's L2 when
+  // read and no barrier separates copy and GEMM (see kConvTeamChunks).
+  if (team_chunks && phase_chunk_dim(g) == 1 && cout_g > 1 && !detail::on_one_thread()) {
+    const PhaseChunks pc = plan_phase_chunks(g, planes, std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread));
+    const int64_t nchunks = ceil_div(pc.rows_total, pc.chunk);
+    if (nchunks >= 2 * int64_t(num_threads())) {
+      for (int64_t i = 0; i < G * panels; ++i)
+        pack_panel(Ap + (i / panels) * gstride, cout_g, K, i % panels,
+                   [&](int64_t m, int64_t k) { return w[((i / panels) * cout_g + m) * K + k]; });
+#if defined(_OPENMP)
+#pragma omp parallel
+#endif
+      {
+        // Every thread sizes its buffer for a full chunk (the first), whichever
+        // chunks the dynamic schedule gives it: a repeated call never grows it.
+        const PhaseBuffer b0 = phase_buffer_for(g, pc, 0, pc.chunk);
+        detail::scratch_buffer().get(static_cast<std::size_t>(planes * b0.plane() + kNR + b0.Lc[2] + 64));
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
+#endif
+        for (int64_t ci = 0; ci < nchunks; ++ci) {
+          const int64_t o0 = ci * pc.chunk, n_out = std::min(pc.chunk, pc.rows_total - o0);
+          const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
+          const int64_t plane = b.plane(), slack = kNR + b.Lc[2] + 64;
+          float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
+          std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+          fill_phase_rows(x, b, buf, 0, planes * b.rows_per_channel());
+          GemmConv& c = GemmConv::workspace(1);  // this thread's
+          detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act, y);
+          run_gemm_conv(c);  // inside the region: on this thread
+        }
+      }
+      return;
+    }
+  }
   const PhaseChunks pc = plan_phase_chunks(g, planes, phase_buffer_cap(g, max_buffer_floats));
   const int cd = pc.cd;
   const int64_t rows_total = pc.rows_total, chunk = pc.chunk;
-
-  const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
-  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
   for (int64_t o0 = 0; o0 < rows_total; o0 += chunk) {
     const int64_t n_out = std::min(chunk, rows_total - o0);
     const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
@@ -398,25 +480,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
       continue;
     }
     GemmConv& c = GemmConv::workspace(1);  // this thread's, reused: no allocation in steady state
-    c.N = g.n, c.G = G, c.cout_g = cout_g;
-    c.X = buf;
-    c.x_len = planes * plane + slack;
-    c.x_block = cin_g * plane;
-    c.slice = b.Lc[1] * b.Lc[2];
-    c.row = b.Lc[2];
-    c.Y = y;
-    c.OD = g.out[0], c.OH = g.out[1], c.OW = g.out[2];
-    c.bias = bias;
-    c.act = act;
-    GemmPhase& ph = c.add_phase();
-    ph.K = K;
-    ph.koff.resize(static_cast<std::size_t>(K));
-    channel_tap_offsets(g, b, cin_g, ph.koff.data());
-    ph.A = Ap;
-    ph.a_group_stride = gstride;
-    const ChunkGrid cg = chunk_grid(g, cd, o0, n_out);
-    ph.UD = cg.UD, ph.UH = cg.UH, ph.UW = cg.UW;
-    ph.rd = cg.rd, ph.rh = cg.rh;
+    detail::setup_phase_gemm(c, g, b, cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act, y);
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t npack = o0 == 0 ? G * panels : 0;
     run_gemm_conv(c, nfill + npack, [&](int64_t i) {
