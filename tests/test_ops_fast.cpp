@@ -809,8 +809,10 @@ TEST_CASE("fast conv2d: a team with two or more 1 MiB chunks per thread hands ea
   const int saved = esm::num_threads();
   const Case c = c2("3x3 16->24 300x257", 1, 16, 24, 300, 257, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU);
   const Case s2 = c2("3x3 s2 3->16 800x601", 1, 3, 16, 800, 601, 3, 3, {2, 2}, {1, 1}, 1, Activation::ReLU6);
+  // One output channel (the refinements' tails) runs its tap loop per chunk the same way.
+  const Case one = c2("3x3 16->1 300x257", 1, 16, 1, 300, 257, 3, 3, {1, 1}, {1, 1}, 1, Activation::None);
   const int64_t small = ops::simd::kMaxPhaseBufferFloatsOneThread;
-  for (const Case& cc : {c, s2}) {
+  for (const Case& cc : {c, s2, one}) {
     CAPTURE(cc.name);
     const Inputs in = make_inputs(cc, 7);
     Tensor want = Tensor::zeros(out_shape(cc));

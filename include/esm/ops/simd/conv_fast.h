@@ -242,15 +242,19 @@ constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 // KD-deep input windows: 1.2-1.56x slower at 2 MiB, bench/RESULTS.md).
 constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
 
-// On a team, a 2-d conv (Cout > 1) with at least two such chunks per thread
-// hands each thread whole chunks instead (conv_forward_gemm, dynamic
-// schedule): copy and GEMM of a chunk on one core, no barrier between them.
+// On a team, a 2-d conv (groups 1, or Cout > 1) with at least two such
+// chunks per thread hands each thread whole chunks instead
+// (conv_forward_gemm, dynamic schedule): copy and GEMM of a chunk on one
+// core, no barrier between them.
 // False: the team shares each large chunk's copy and then its GEMM.
 // Same-process A/B on the 2-core Zen 3, two threads, min of 10 alternating
 // calls with the caches flushed before each (as in the network, where an
 // input comes from an earlier layer): per-thread / shared 0.72-0.88 for the
 // stems (3->16, 3->32 s2 @384x1248; 16->24 s2 @192x624), 16->16 and 8->16
 // at 384x1248 and 48->16 at 192x624; 0.95-1.07 (no change) for the rest.
+// Convs with one output channel (conv_one_output_channel: the refinements'
+// 8->1 and 16->1 tails at full and half resolution) likewise run a chunk per
+// thread: 0.45-0.70 flushed, 0.94-1.06 warm.
 // Inside S (profiled, unpaired, 10 alternating rounds): stems 0.85-0.89,
 // convolution time 0.966 against 0.979 for a control that changed nothing.
 constexpr bool kConvTeamChunks = true;
@@ -431,7 +435,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
   // whole chunks of output rows (dynamic), copies its chunk's input window
   // and runs the GEMM on it alone, so the copy is still in its core's L2 when
   // read and no barrier separates copy and GEMM (see kConvTeamChunks).
-  if (team_chunks && phase_chunk_dim(g) == 1 && cout_g > 1 && !detail::on_one_thread()) {
+  if (team_chunks && phase_chunk_dim(g) == 1 && (cout_g > 1 || G == 1) && !detail::on_one_thread()) {
     const PhaseChunks pc = plan_phase_chunks(g, planes, std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread));
     const int64_t nchunks = ceil_div(pc.rows_total, pc.chunk);
     if (nchunks >= 2 * int64_t(num_threads())) {
@@ -455,6 +459,10 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
           const int64_t plane = b.plane(), slack = kNR + b.Lc[2] + 64;
           float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
           std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+          if (cout_g == 1) {  // fills the chunk and runs it on this thread (inside the region)
+            detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, planes * b.rows_per_channel(), pc, o0, n_out);
+            continue;
+          }
           fill_phase_rows(x, b, buf, 0, planes * b.rows_per_channel());
           GemmConv& c = GemmConv::workspace(1);  // this thread's
           detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act, y);
