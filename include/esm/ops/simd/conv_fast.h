@@ -238,15 +238,16 @@ constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 // the chunk is large: one parallel region with a barrier after its copy;
 // 2 MiB shared chunks had measured up to 13% slower on two threads than
 // 8 MiB ones); otherwise each thread takes whole 1 MiB chunks
-// (kConvTeamChunks). 3-d convs keep the large chunks (smaller ones re-read more of their
-// KD-deep input windows: 1.2-1.56x slower at 2 MiB, bench/RESULTS.md).
+// (kConvTeamChunks). 3-d convs keep the large chunks (smaller ones re-read
+// more of their KD-deep input windows: 1.2-1.56x slower at 2 MiB,
+// bench/RESULTS.md).
 constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
 
 // On a team, a 2-d conv (groups 1, or Cout > 1) with at least two such
 // chunks per thread hands each thread whole chunks instead
 // (conv_forward_gemm, dynamic schedule): copy and GEMM of a chunk on one
-// core, no barrier between them.
-// False: the team shares each large chunk's copy and then its GEMM.
+// core, no barrier between them. False: the team shares each large
+// chunk's copy and then its GEMM.
 // Same-process A/B on the 2-core Zen 3, two threads, min of 10 alternating
 // calls with the caches flushed before each (as in the network, where an
 // input comes from an earlier layer): per-thread / shared 0.72-0.88 for the

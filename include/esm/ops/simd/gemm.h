@@ -32,10 +32,10 @@
 // own offset) a tile that feeds many weight panels has its first panel
 // write the B vectors it loads into a contiguous copy, which the other
 // panels read (see kPackMinPanels). The next tile's output lines are
-// prefetched for writing. Per task the output
-// slices (3-d depth) are the outer loop, then the stride phases, then the q
-// tiles, so a 3-d conv re-reads each input slice from L2 for its KD output
-// slices and a transposed conv its input region for all phases.
+// prefetched for writing. Per task the output slices (3-d depth) are the
+// outer loop, then the stride phases, then the q tiles, so a 3-d conv
+// re-reads each input slice from L2 for its KD output slices and a
+// transposed conv its input region for all phases.
 //
 // Threads: one OpenMP region per call: a prep loop (input copy, weight
 // packing), then dynamically scheduled tasks = (image, group, run of q
