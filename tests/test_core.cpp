@@ -1,6 +1,9 @@
 // Core: Shape, Tensor views, half conversions, Arena, errors.
 #include "support/golden.h"
 
+#include <atomic>
+#include <string>
+
 using esm::Shape;
 using esm::Tensor;
 
@@ -78,6 +81,37 @@ TEST_CASE("errors carry a code and a message") {
     CHECK(e.code() == esm::ErrorCode::Format);
     CHECK(std::string(e.what()) == "field magic is wrong");
   }
+}
+
+TEST_CASE("RegionError carries the first exception out of a parallel region") {
+  // An exception may not leave an OpenMP region (std::terminate): the
+  // kernels that allocate inside one (conv_fast.h's per-thread chunks) run
+  // their work through RegionError and rethrow after the region.
+  esm::RegionError err;
+  std::atomic<int> ran{0};
+#if defined(_OPENMP)
+#pragma omp parallel for num_threads(2) schedule(dynamic, 1)
+#endif
+  for (int i = 0; i < 64; ++i)
+    err.run([&] {
+      ran.fetch_add(1);
+      if (i == 3) esm::fail(esm::ErrorCode::ResourceLimit, "out of memory (test)");
+    });
+  CHECK(ran.load() >= 1);  // the throwing call ran; those after it may be skipped
+  CHECK(ran.load() <= 64);
+  try {
+    err.rethrow();
+    CHECK_MESSAGE(false, "rethrow() did not throw");
+  } catch (const esm::Error& e) {
+    CHECK(e.code() == esm::ErrorCode::ResourceLimit);
+    CHECK(std::string(e.what()) == "out of memory (test)");
+  }
+  esm::RegionError none;
+  int calls = 0;
+  none.run([&] { ++calls; });
+  none.run([&] { ++calls; });
+  CHECK(calls == 2);
+  CHECK_NOTHROW(none.rethrow());
 }
 
 TEST_CASE("activations match their definitions") {

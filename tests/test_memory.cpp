@@ -28,6 +28,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
+#include <thread>
 #include <vector>
 
 namespace {
@@ -203,6 +204,76 @@ TEST_CASE("memory: the fused block path runs allocation-free after the first cal
   CHECK(allocations_of(run) == 0);
   CHECK(bit_identical(z, z1));
   CHECK(bit_identical(y, y1));
+}
+
+// conv_fast.h's per-thread chunks: every thread of the team reserves its
+// GEMM storage for the largest chunk first (reserve_gemm_conv), whichever
+// chunks the dynamic schedule then hands it. On a fresh thread (empty
+// thread_local storage), a reserved call allocates nothing; unreserved, the
+// same calls do (so the check can fail).
+TEST_CASE("memory: reserve_gemm_conv sizes a thread's GEMM storage ahead of its calls") {
+  namespace simd = esm::ops::simd;
+  const int64_t M = 8, K = 16, n_big = 24 * 200 + 5, n_small = 24 * 5;  // < 2e6 MACs: on the calling thread
+  std::vector<float> A(static_cast<std::size_t>(simd::packed_weights_size(M, K)), 0.5f);
+  std::vector<float> X(static_cast<std::size_t>(K * n_big + 64), 0.25f), Y(static_cast<std::size_t>(M * n_big));
+  auto calls_on_fresh_thread = [&](bool reserve) {
+    long n = -1;
+    std::thread t([&] {
+      simd::GemmConv big, small;  // their phases allocate here, before counting
+      simd::setup_flat_gemm(big, A.data(), M, K, X.data(), int64_t(X.size()), n_big, n_big, nullptr,
+                            esm::Activation::ReLU, Y.data(), n_big, 0);
+      simd::setup_flat_gemm(small, A.data(), M, K, X.data(), int64_t(X.size()), n_big, n_small, nullptr,
+                            esm::Activation::ReLU, Y.data(), n_big, 0);
+      if (reserve) simd::reserve_gemm_conv(big);
+      n = allocations_of([&] {
+        simd::run_gemm_conv(small);
+        simd::run_gemm_conv(big);
+      });
+    });
+    t.join();
+    return n;
+  };
+  CHECK(calls_on_fresh_thread(false) > 0);
+  CHECK(calls_on_fresh_thread(true) == 0);
+}
+
+// The same path through a conv: a 2-d conv with at least two 1 MiB chunks
+// per thread on a team of two (the model reaches it only at sizes larger
+// than this file's).
+TEST_CASE("memory: a team's per-thread conv chunks run allocation-free after the first call") {
+  const esm::Tensor x = pattern_tensor({1, 16, 300, 257}, 21);
+  const esm::Tensor w = pattern_tensor({24, 16, 3, 3}, 22), b = pattern_tensor({24}, 23);
+  const esm::Tensor w1 = pattern_tensor({1, 16, 3, 3}, 24), b1 = pattern_tensor({1}, 25);
+  esm::ops::detail::ConvGeom g;
+  g.n = 1, g.cin = 16, g.cout = 24;
+  g.in[1] = 300, g.in[2] = 257, g.out[1] = 300, g.out[2] = 257;
+  g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
+  esm::ops::detail::ConvGeom g1 = g;
+  g1.cout = 1;
+  esm::Tensor y = esm::Tensor::zeros({1, 24, 300, 257}), y1 = esm::Tensor::zeros({1, 1, 300, 257});
+  long first = -1, later = -1;
+  esm::Tensor again, again1;
+  std::thread t([&] {  // a fresh thread, with a fresh team of two
+    esm::set_num_threads(2);
+    auto run = [&] {
+      esm::ops::simd::conv_forward_gemm(x.data<float>(), w.data<float>(), b.data<float>(), y.data<float>(), g,
+                                        esm::Activation::GELU);
+      esm::ops::simd::conv_forward_gemm(x.data<float>(), w1.data<float>(), b1.data<float>(), y1.data<float>(), g1,
+                                        esm::Activation::None);
+    };
+    first = allocations_of(run);
+    again = y.clone(), again1 = y1.clone();
+    later = allocations_of([&] {
+      for (int i = 0; i < 4; ++i) run();
+    });
+  });
+  t.join();
+#if defined(_OPENMP)
+  CHECK(first > 0);  // the fresh threads size their storage on the first call
+#endif
+  CHECK(later == 0);
+  CHECK(bit_identical(y, again));
+  CHECK(bit_identical(y1, again1));
 }
 
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {

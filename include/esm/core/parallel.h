@@ -4,6 +4,7 @@
 #error "include <esm/esm.h>, not esm/core/parallel.h directly"
 #endif
 
+#include <atomic>
 #include <exception>
 
 #if defined(_OPENMP)
@@ -66,5 +67,35 @@ inline void parallel_pair(F&& f) {
   for (const std::exception_ptr& e : err)
     if (e) std::rethrow_exception(e);
 }
+
+// Carries the first exception thrown on any thread of a parallel region out
+// of it: an exception may not leave an OpenMP region (the process would
+// terminate). Inside the region, run(f) calls f unless some f has thrown
+// already; after it, rethrow() throws that first exception, if any.
+class RegionError {
+ public:
+  template <class F>
+  void run(F&& f) {
+    if (failed_.load(std::memory_order_relaxed)) return;
+    try {
+      f();
+    } catch (...) {
+#if defined(_OPENMP)
+#pragma omp critical(esm_region_error)
+#endif
+      {
+        if (!err_) err_ = std::current_exception();
+      }
+      failed_.store(true, std::memory_order_relaxed);
+    }
+  }
+  void rethrow() const {
+    if (err_) std::rethrow_exception(err_);
+  }
+
+ private:
+  std::exception_ptr err_;
+  std::atomic<bool> failed_{false};
+};
 
 }  // namespace esm

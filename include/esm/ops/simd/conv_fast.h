@@ -234,20 +234,21 @@ constexpr int64_t kMaxPhaseBufferFloats = int64_t(2) << 20;
 // still in L2. Measured (2-core AMD EPYC, one thread, min of 30 interleaved
 // runs): 3-8% faster on the S/M/L convs at 1/1 and 1/2 of KITTI size, the
 // same bits (every output's sum is formed in the same order). A team shares
-// a chunk only where there are fewer than two such chunks per thread (then
-// the chunk is large: one parallel region with a barrier after its copy;
-// 2 MiB shared chunks had measured up to 13% slower on two threads than
-// 8 MiB ones); otherwise each thread takes whole 1 MiB chunks
+// a chunk where a 2-d conv has fewer than two such chunks per thread, and
+// always for 3-d convs and for grouped convs with one output channel per
+// group (then the chunk is large: one parallel region with a barrier after
+// its copy; 2 MiB shared chunks had measured up to 13% slower on two
+// threads than 8 MiB ones); otherwise each thread takes whole 1 MiB chunks
 // (kConvTeamChunks). 3-d convs keep the large chunks (smaller ones re-read
 // more of their KD-deep input windows: 1.2-1.56x slower at 2 MiB,
 // bench/RESULTS.md).
 constexpr int64_t kMaxPhaseBufferFloatsOneThread = int64_t(1) << 18;
 
-// On a team, a 2-d conv (groups 1, or Cout > 1) with at least two such
-// chunks per thread hands each thread whole chunks instead
-// (conv_forward_gemm, dynamic schedule): copy and GEMM of a chunk on one
-// core, no barrier between them. False: the team shares each large
-// chunk's copy and then its GEMM.
+// On a team, a 2-d conv (one group, or more than one output channel per
+// group) with at least two such chunks per thread hands each thread whole
+// chunks instead (conv_forward_gemm, dynamic schedule): copy and GEMM of a
+// chunk on one core, no barrier between them. False: the team shares each
+// large chunk's copy and then its GEMM.
 // Same-process A/B on the 2-core Zen 3, two threads, min of 10 alternating
 // calls with the caches flushed before each (as in the network, where an
 // input comes from an earlier layer): per-thread / shared 0.72-0.88 for the
@@ -388,6 +389,12 @@ inline ChunkGrid chunk_grid(const ::esm::ops::detail::ConvGeom& g, int cd, int64
 
 namespace detail {
 // One output channel: the depthwise kernel's tap loop (defined below, after DwChannel).
+// Its tap offsets live in this thread's vector, kept between calls (no
+// allocation in steady state).
+inline std::vector<int64_t>& one_output_channel_taps() {
+  thread_local std::vector<int64_t> taps;
+  return taps;
+}
 inline void conv_one_output_channel(const float* x, const float* w, const float* bias, float* y,
                                     const ::esm::ops::detail::ConvGeom& g, Activation act, const PhaseBuffer& b,
                                     float* buf, int64_t nfill, const PhaseChunks& pc, int64_t o0, int64_t n_out);
@@ -432,10 +439,11 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
   const int64_t planes = g.n * g.cin;
   const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
   float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(G * gstride));
-  // A team on a 2-d conv too large for one L2-sized chunk: each thread takes
-  // whole chunks of output rows (dynamic), copies its chunk's input window
-  // and runs the GEMM on it alone, so the copy is still in its core's L2 when
-  // read and no barrier separates copy and GEMM (see kConvTeamChunks).
+  // A team on a 2-d conv with at least two 1 MiB chunks per thread: each
+  // thread takes whole chunks of output rows (dynamic), copies its chunk's
+  // input window and runs the GEMM on it alone, so the copy is still in its
+  // core's L2 when read and no barrier separates copy and GEMM (see
+  // kConvTeamChunks).
   if (team_chunks && phase_chunk_dim(g) == 1 && (cout_g > 1 || G == 1) && !detail::on_one_thread()) {
     const PhaseChunks pc = plan_phase_chunks(g, planes, std::min(max_buffer_floats, kMaxPhaseBufferFloatsOneThread));
     const int64_t nchunks = ceil_div(pc.rows_total, pc.chunk);
@@ -443,33 +451,51 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
       for (int64_t i = 0; i < G * panels; ++i)
         pack_panel(Ap + (i / panels) * gstride, cout_g, K, i % panels,
                    [&](int64_t m, int64_t k) { return w[((i / panels) * cout_g + m) * K + k]; });
+      RegionError err;  // a throw (out of memory) must not leave the region
 #if defined(_OPENMP)
 #pragma omp parallel
 #endif
       {
-        // Every thread sizes its buffer for a full chunk (the first), whichever
-        // chunks the dynamic schedule gives it: a repeated call never grows it.
-        const PhaseBuffer b0 = phase_buffer_for(g, pc, 0, pc.chunk);
-        detail::scratch_buffer().get(static_cast<std::size_t>(planes * b0.plane() + kNR + b0.Lc[2] + 64));
+        // Every thread sizes its storage for a full chunk (the first, the
+        // largest): its input buffer, its tap offsets or GEMM workspace and
+        // schedule, whichever chunks the dynamic schedule gives it, so that
+        // a repeated call grows none of them on any thread.
+        err.run([&] {
+          const PhaseBuffer b0 = phase_buffer_for(g, pc, 0, pc.chunk);
+          const int64_t len0 = planes * b0.plane() + kNR + b0.Lc[2] + 64;
+          float* buf0 = detail::scratch_buffer().get(static_cast<std::size_t>(len0));
+          if (cout_g == 1) {
+            detail::one_output_channel_taps().reserve(static_cast<std::size_t>(K));
+            return;
+          }
+          GemmConv& c0 = GemmConv::workspace(1);
+          detail::setup_phase_gemm(c0, g, b0, pc.cd, 0, pc.chunk, buf0, len0, Ap, gstride, bias, act, y);
+          reserve_gemm_conv(c0);
+        });
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
         for (int64_t ci = 0; ci < nchunks; ++ci) {
-          const int64_t o0 = ci * pc.chunk, n_out = std::min(pc.chunk, pc.rows_total - o0);
-          const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
-          const int64_t plane = b.plane(), slack = kNR + b.Lc[2] + 64;
-          float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-          std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
-          if (cout_g == 1) {  // fills the chunk and runs it on this thread (inside the region)
-            detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, planes * b.rows_per_channel(), pc, o0, n_out);
-            continue;
-          }
-          fill_phase_rows(x, b, buf, 0, planes * b.rows_per_channel());
-          GemmConv& c = GemmConv::workspace(1);  // this thread's
-          detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act, y);
-          run_gemm_conv(c);  // inside the region: on this thread
+          err.run([&] {
+            const int64_t o0 = ci * pc.chunk, n_out = std::min(pc.chunk, pc.rows_total - o0);
+            const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
+            const int64_t plane = b.plane(), slack = kNR + b.Lc[2] + 64;
+            float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
+            std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+            if (cout_g == 1) {  // fills the chunk and runs it on this thread (inside the region)
+              detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, planes * b.rows_per_channel(), pc, o0,
+                                              n_out);
+              return;
+            }
+            fill_phase_rows(x, b, buf, 0, planes * b.rows_per_channel());
+            GemmConv& c = GemmConv::workspace(1);  // this thread's
+            detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act,
+                                     y);
+            run_gemm_conv(c);  // inside the region: on this thread
+          });
         }
       }
+      err.rethrow();
       return;
     }
   }
@@ -713,8 +739,7 @@ inline void conv_one_output_channel(const float* x, const float* w, const float*
                                     const ::esm::ops::detail::ConvGeom& g, Activation act, const PhaseBuffer& b,
                                     float* buf, int64_t nfill, const PhaseChunks& pc, int64_t o0, int64_t n_out) {
   const int64_t KK = g.k[0] * g.k[1] * g.k[2], K = g.cin * KK, plane = b.plane();
-  thread_local std::vector<int64_t> tl_toff;  // kept between calls: no allocation in steady state
-  std::vector<int64_t>& toff = tl_toff;
+  std::vector<int64_t>& toff = one_output_channel_taps();
   toff.resize(static_cast<std::size_t>(K));
   channel_tap_offsets(g, b, g.cin, toff.data());
   const ChunkGrid cg = chunk_grid(g, pc.cd, o0, n_out);

@@ -375,6 +375,41 @@ struct GemmTask {
   int64_t n, g, u0, u1, t0, t1, p0, p1;
 };
 
+// Whether every two of a tile's B row offsets lie at least kNR floats apart
+// (no two rows overlap: packing them pays, see kPackMinPanels); `sorted` is
+// scratch. Every pair, not only neighbours in k: a stride-2 conv's
+// phase-split taps (0,0), (0,1), (0,2) lie at 0, Q, 1 (Q: a phase plane), so
+// its neighbours in k are a plane apart while taps 0 and 2 overlap, and such
+// a tile is read in place like a stride-1 3x3 conv's.
+inline bool rows_apart(const std::vector<int64_t>& koff, std::vector<int64_t>& sorted) {
+  sorted.assign(koff.begin(), koff.end());
+  std::sort(sorted.begin(), sorted.end());
+  for (std::size_t k = 1; k < sorted.size(); ++k)
+    if (sorted[k] - sorted[k - 1] < kNR) return false;
+  return true;
+}
+
+// One run_gemm_conv call's schedule (plan_gemm_conv), in this thread's
+// storage (this_thread_plan): kept between calls, so a repeated call
+// allocates nothing.
+struct GemmPlan {
+  std::vector<int64_t> tiles_of, koff_max;  // per phase: q tiles, largest B row offset
+  std::vector<char> apart;                  // per phase: every two B rows >= kNR floats apart
+  std::vector<int64_t> sorted;              // a sorted copy of one phase's koff
+  std::vector<GemmTask> tasks;
+  int64_t tiles_max = 0, k_max = 0;
+  bool parallel = false, panel_outer = false;
+};
+inline GemmPlan& this_thread_plan() {
+  thread_local GemmPlan plan;
+  return plan;
+}
+// This thread's copy of a tile's B rows (a tail tile, or a packed tile).
+inline Scratch& this_thread_tile_copy() {
+  thread_local Scratch s;
+  return s;
+}
+
 }  // namespace detail
 
 // Convolutions below this many multiply-accumulates run on the calling
@@ -382,13 +417,12 @@ struct GemmTask {
 // machine but up to a scheduler time slice when the cores are shared.
 constexpr double kParallelMinMacs = 2e6;
 
-// Runs the problem with OpenMP, in one parallel region: first prep(i) for
-// i < nprep (input copies, weight packing; statically scheduled, then a
-// barrier), then the GEMM tasks. Every output position of every phase is
-// written exactly once.
-template <typename Prep>
-inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
-  using detail::GemmTask;
+namespace detail {
+// run_gemm_conv's schedule for `c` into `pl`: per-phase tiles, B row
+// offsets and apartness, the loop order and the task list (tiles_max 0: no
+// output). Computes nothing; reserve_gemm_conv uses it to size a thread's
+// storage ahead of a call.
+inline void plan_gemm_conv(const GemmConv& c, GemmPlan& pl) {
   const int64_t panels = ceil_div(c.cout_g, kMR);
   const int nt = num_threads();
   // Tasks: (image, group, run of q tiles, run of output slices, run of
@@ -398,24 +432,18 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   // by every stride phase) are re-read from L2, not from memory.
   int64_t tiles_max = 0, ud_max = 0, k_max = 0;  // over the phases
   double macs = 0;
-  // This thread's per-call vectors, kept between calls (no allocation in
-  // steady state). Named through references: inside the parallel region a
-  // thread_local's name would mean each worker's own (empty) copy.
-  thread_local std::vector<int64_t> tl_tiles_of, tl_koff_max;
-  thread_local std::vector<GemmTask> tl_tasks;
-  std::vector<int64_t>& tiles_of = tl_tiles_of;
-  std::vector<int64_t>& koff_max = tl_koff_max;
-  std::vector<GemmTask>& tasks = tl_tasks;
-  thread_local std::vector<char> tl_apart;
-  std::vector<char>& apart = tl_apart;
+  std::vector<int64_t>& tiles_of = pl.tiles_of;
+  std::vector<int64_t>& koff_max = pl.koff_max;
+  std::vector<GemmTask>& tasks = pl.tasks;
+  std::vector<char>& apart = pl.apart;
+  std::vector<int64_t>& sorted = pl.sorted;
   tiles_of.assign(c.num_phases, 0);
   koff_max.assign(c.num_phases, 0);
   apart.assign(c.num_phases, 1);
   for (std::size_t i = 0; i < c.num_phases; ++i) {
     const GemmPhase& P = c.phases[i];
     for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
-    for (std::size_t k = 1; k < P.koff.size(); ++k)
-      if (std::abs(P.koff[k] - P.koff[k - 1]) < kNR) apart[i] = 0;
+    apart[i] = rows_apart(P.koff, sorted) ? 1 : 0;
     k_max = std::max(k_max, P.K);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
@@ -424,6 +452,9 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
     ud_max = std::max(ud_max, P.UD);
     macs += double(c.N * c.G * P.UD) * double(qlen) * double(c.cout_g) * double(std::max<int64_t>(P.K, 1));
   }
+  pl.tiles_max = tiles_max;
+  pl.k_max = k_max;
+  tasks.clear();
   if (tiles_max == 0) return;  // no output: nothing to prepare either
   const int64_t target = 12 * int64_t(nt);
   const int64_t tiles_all = c.N * c.G * tiles_max;
@@ -440,8 +471,8 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   // 96->32; on one thread 0.99-1.11 for all of them. So the tiles stay outer
   // elsewhere. A task then holds a run of tiles whose B rows (about 128K
   // floats) stay in L2 while each of its panels sweeps them.
-  const bool parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
-  const bool panel_outer = c.num_phases == 1 && ud_max == 1 &&
+  const bool parallel = pl.parallel = macs >= kParallelMinMacs && nt > 1 && !in_parallel();
+  const bool panel_outer = pl.panel_outer = c.num_phases == 1 && ud_max == 1 &&
                            (c.order == GemmOrder::PanelsOuter ||
                             (c.order == GemmOrder::Auto && parallel && k_max <= 128 && panels >= 12 &&
                              tiles_all < 2 * target));
@@ -458,7 +489,6 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   if (panel_outer) msplit = std::min<int64_t>(panels, ceil_div(target, qtasks * udsplit));
   else if (qtasks * udsplit < 4 * nt) msplit = std::min<int64_t>(panels, ceil_div(8 * nt, qtasks * udsplit));
   const int64_t ppc = ceil_div(panels, msplit);
-  tasks.clear();
   tasks.reserve(static_cast<std::size_t>(qtasks * udsplit * msplit + 16));
   for (int64_t n = 0; n < c.N; ++n)
     for (int64_t g = 0; g < c.G; ++g)
@@ -467,6 +497,35 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
           for (int64_t p0 = 0; p0 < panels; p0 += ppc)
             tasks.push_back(GemmTask{n, g, u0, std::min(ud_max, u0 + udc), t0, std::min(tiles_max, t0 + tpc), p0,
                                      std::min(panels, p0 + ppc)});
+}
+}  // namespace detail
+
+// Sizes this thread's storage for a later run_gemm_conv(c) on this thread
+// (its schedule and tile copy), computing nothing: a team whose threads
+// take whole chunks calls it for the largest chunk on every thread, so that
+// no call grows it, whichever chunks the dynamic schedule hands out.
+inline void reserve_gemm_conv(const GemmConv& c) {
+  detail::plan_gemm_conv(c, detail::this_thread_plan());
+  detail::this_thread_tile_copy().get(static_cast<std::size_t>(std::max<int64_t>(detail::this_thread_plan().k_max, 1) * kNR));
+}
+
+// Runs the problem with OpenMP, in one parallel region: first prep(i) for
+// i < nprep (input copies, weight packing; statically scheduled, then a
+// barrier), then the GEMM tasks. Every output position of every phase is
+// written exactly once.
+template <typename Prep>
+inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
+  // The schedule, in this thread's storage; inside the region below the
+  // workers read it through these references (their own would be empty).
+  detail::GemmPlan& pl = detail::this_thread_plan();
+  detail::plan_gemm_conv(c, pl);
+  if (pl.tiles_max == 0) return;  // no output: nothing to prepare either
+  const std::vector<int64_t>& tiles_of = pl.tiles_of;
+  const std::vector<int64_t>& koff_max = pl.koff_max;
+  const std::vector<char>& apart = pl.apart;
+  const std::vector<detail::GemmTask>& tasks = pl.tasks;
+  const int64_t k_max = pl.k_max;
+  const bool parallel = pl.parallel, panel_outer = pl.panel_outer;
   const int64_t ntasks = static_cast<int64_t>(tasks.size());
   const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
@@ -487,14 +546,14 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
     // This thread's copy of a tail tile, sized here by every thread of the
     // team (which thread gets the tail task varies): a repeated call then
     // never grows it, on any thread.
-    thread_local Scratch packed;
+    Scratch& packed = detail::this_thread_tile_copy();
     packed.get(static_cast<std::size_t>(std::max<int64_t>(k_max, 1) * kNR));
     detail::TileSeg seg[kNR + 1];
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
     for (int64_t ti = 0; ti < ntasks; ++ti) {
-      const GemmTask& T = tasks[static_cast<std::size_t>(ti)];
+      const detail::GemmTask& T = tasks[static_cast<std::size_t>(ti)];
       float* yimg = c.Y + (T.n * cout + T.g * c.cout_g) * ldy;
       const float* bias_g = c.bias ? c.bias + T.g * c.cout_g : nullptr;
       for (int64_t ud = T.u0; ud < T.u1; ++ud) {
