@@ -801,19 +801,19 @@ TEST_CASE("fast paths: which row strides crowd the L1 (gemm.h rows_crowd_l1)") {
   }
 }
 
-TEST_CASE("fast paths: which B rows lie apart for packed tiles (gemm.h rows_apart)") {
+TEST_CASE("fast paths: whose B rows are packed (gemm.h rows_packable)") {
   using ops::simd::kNR;
-  std::vector<int64_t> scratch;
+  using ops::simd::detail::rows_packable;
   const int64_t Q = 96 * 312;  // a phase plane
-  CHECK(ops::simd::detail::rows_apart({}, scratch));
-  CHECK(ops::simd::detail::rows_apart({0, Q, 2 * Q, 3 * Q}, scratch));  // a 1x1 conv: a plane apart
-  CHECK(ops::simd::detail::rows_apart({2 * kNR, 0, kNR}, scratch));     // any order, exactly kNR apart
-  CHECK_FALSE(ops::simd::detail::rows_apart({0, kNR - 1}, scratch));
-  CHECK_FALSE(ops::simd::detail::rows_apart({0, 1, 2, Q, Q + 1}, scratch));  // a stride-1 3x3 conv's taps
-  // A stride-2 3x3 conv's phase-split taps (0,0), (0,1), (0,2): neighbours in
-  // k lie a plane apart, but taps 0 and 2 overlap.
-  CHECK_FALSE(ops::simd::detail::rows_apart({0, Q, 1}, scratch));
-  CHECK_FALSE(ops::simd::detail::rows_apart({5 * Q, 0, 3 * Q, 5 * Q + 3}, scratch));
+  CHECK(rows_packable({}));
+  CHECK(rows_packable({0, Q, 2 * Q, 3 * Q}));  // a 1x1 conv: a plane apart
+  CHECK(rows_packable({2 * kNR, kNR, 0}));     // exactly kNR apart, either direction
+  CHECK_FALSE(rows_packable({0, kNR - 1}));
+  CHECK_FALSE(rows_packable({0, 1, 2, Q, Q + 1, Q + 2}));  // a stride-1 3x3 conv's taps: in place
+  // A stride-2 conv's phase-split taps (0,0), (0,1), (0,2): neighbours in k
+  // lie in different phases (packing measured faster) though 0 and 2 overlap.
+  CHECK(rows_packable({0, Q, 1}));
+  CHECK_FALSE(rows_packable({0, Q, Q + 3}));
 }
 
 TEST_CASE("fast conv2d: a team with two or more 1 MiB chunks per thread hands each thread whole chunks") {

@@ -27,9 +27,10 @@
 // Where B's rows overlap (a 3x3 conv: the taps of one input row are
 // neighbouring offsets, so a tile's Cin*KH rows of ~kNR+KW floats serve all
 // its K rows) they are read in place: a packed K x kNR copy would triple the
-// tile's L1 footprint (measured 2-16% slower). Where no two rows overlap
-// (1x1 convs, plain GEMMs: K streams a plane apart, each row read at its
-// own offset) a tile that feeds many weight panels has its first panel
+// tile's L1 footprint (measured 2-16% slower). Where each row lies apart
+// from the one before it in k (1x1 convs, plain GEMMs: K streams a plane
+// apart; stride-2 convs, whose taps alternate between phase planes: see
+// rows_packable) a tile that feeds many weight panels has its first panel
 // write the B vectors it loads into a contiguous copy, which the other
 // panels read (see kPackMinPanels). The next tile's output lines are
 // prefetched for writing. Per task the output slices (3-d depth) are the
@@ -201,7 +202,8 @@ struct TileSeg {
 #ifndef ESM_GEMM_PREFETCH
 #define ESM_GEMM_PREFETCH 1
 #endif
-// Tiles outer, a q tile whose B rows are all at least kNR floats apart,
+// Tiles outer, a q tile whose B rows are packable (rows_packable: each at
+// least kNR floats from the one before it in k),
 // with K >= kPackMinK and at least kPackMinPanels weight panels in its task,
 // runs its first panel on the rows in place while copying them into one
 // contiguous K x kNR panel (run_tile_packing), and its other panels on the
@@ -375,17 +377,22 @@ struct GemmTask {
   int64_t n, g, u0, u1, t0, t1, p0, p1;
 };
 
-// Whether every two of a tile's B row offsets lie at least kNR floats apart
-// (no two rows overlap: packing them pays, see kPackMinPanels); `sorted` is
-// scratch. Every pair, not only neighbours in k: a stride-2 conv's
-// phase-split taps (0,0), (0,1), (0,2) lie at 0, Q, 1 (Q: a phase plane), so
-// its neighbours in k are a plane apart while taps 0 and 2 overlap, and such
-// a tile is read in place like a stride-1 3x3 conv's.
-inline bool rows_apart(const std::vector<int64_t>& koff, std::vector<int64_t>& sorted) {
-  sorted.assign(koff.begin(), koff.end());
-  std::sort(sorted.begin(), sorted.end());
-  for (std::size_t k = 1; k < sorted.size(); ++k)
-    if (sorted[k] - sorted[k - 1] < kNR) return false;
+// Whether a tile's B rows are packed (see kPackMinPanels): each row lies at
+// least kNR floats from the row before it in k. That holds for 1x1 convs
+// and plain GEMMs (rows a plane apart) and for stride-2 convs, whose
+// phase-split taps (0,0), (0,1), (0,2) lie at 0, Q, 1 (Q: a phase plane):
+// neighbours in k sit in different phases although taps 0 and 2 overlap.
+// It fails for stride-1 convs, whose taps along a row are 1 float apart
+// (their Cin*KH overlapping rows stay in L1; packing every 3x3 tile had
+// measured 1.07-1.16x slower). Same-process A/B, 2-core Zen 3, min of 10
+// alternating calls, caches flushed, packed / in place, the 3x3 s2 convs of
+// S/M/L with >= 8 panels (24->32 @96x312 ... 48->64 @96x312, 32->48
+// @192x624, 3-d 24->40 and 40->72): 0.81-0.96 on one thread, 0.84-0.96 on
+// two; a 4-panel control (never packed) 0.99-1.01. So the overlap of
+// non-neighbours is left alone on purpose.
+inline bool rows_packable(const std::vector<int64_t>& koff) {
+  for (std::size_t k = 1; k < koff.size(); ++k)
+    if (std::abs(koff[k] - koff[k - 1]) < kNR) return false;
   return true;
 }
 
@@ -394,8 +401,7 @@ inline bool rows_apart(const std::vector<int64_t>& koff, std::vector<int64_t>& s
 // allocates nothing.
 struct GemmPlan {
   std::vector<int64_t> tiles_of, koff_max;  // per phase: q tiles, largest B row offset
-  std::vector<char> apart;                  // per phase: every two B rows >= kNR floats apart
-  std::vector<int64_t> sorted;              // a sorted copy of one phase's koff
+  std::vector<char> apart;                  // per phase: rows_packable(koff)
   std::vector<GemmTask> tasks;
   int64_t tiles_max = 0, k_max = 0;
   bool parallel = false, panel_outer = false;
@@ -436,14 +442,13 @@ inline void plan_gemm_conv(const GemmConv& c, GemmPlan& pl) {
   std::vector<int64_t>& koff_max = pl.koff_max;
   std::vector<GemmTask>& tasks = pl.tasks;
   std::vector<char>& apart = pl.apart;
-  std::vector<int64_t>& sorted = pl.sorted;
   tiles_of.assign(c.num_phases, 0);
   koff_max.assign(c.num_phases, 0);
   apart.assign(c.num_phases, 1);
   for (std::size_t i = 0; i < c.num_phases; ++i) {
     const GemmPhase& P = c.phases[i];
     for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
-    apart[i] = rows_apart(P.koff, sorted) ? 1 : 0;
+    apart[i] = rows_packable(P.koff) ? 1 : 0;
     k_max = std::max(k_max, P.K);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
