@@ -13,7 +13,7 @@
 // Activation accuracy of the SIMD epilogue against the scalar specification
 // (esm::apply_activation), measured over [-12, 12] in steps of 1e-5:
 //   GELU:  |simd - scalar| <= 4.8e-7 absolute (<= ~2 ulp for |x| >= 1);
-//          erf itself (v_erf, A&S 7.1.26) within 5.0e-7 of the exact erf
+//          erf itself (v_erf, A&S 7.1.26) within 5.3e-7 of the exact erf
 //   SiLU, Sigmoid: relative error <= 2.3e-7 (xsimd::exp)
 //   None, ReLU, ReLU6: exact.
 // tests/test_ops_fast.cpp re-measures these bounds.
@@ -100,23 +100,44 @@ ESM_ALWAYS_INLINE vf v_relu(const vf& x) { return xsimd::max(x, vf(0.0f)); }
 // min/max order chosen so that NaN behaves like the scalar relu6 (NaN -> 6 or 0 is
 // irrelevant for finite inputs; finite inputs are exact).
 ESM_ALWAYS_INLINE vf v_relu6(const vf& x) { return xsimd::min(xsimd::max(x, vf(0.0f)), vf(6.0f)); }
+// e^x for x in [-16.5, 0] (no overflow, underflow or NaN to handle):
+// x = n ln2 + r with |r| <= ln2/2 (Cody-Waite: ln2 in a short head and a
+// tail, so n ln2 is exact), e^r by its Taylor series to r^6 (truncation
+// <= 1.2e-7 relative), 2^n through the exponent bits.
+ESM_ALWAYS_INLINE vf v_exp_small_neg(const vf& x) {
+  const vf n = xsimd::nearbyint(x * vf(1.44269504088896341f));
+  vf r = xsimd::fnma(n, vf(0.693145751953125f), x);
+  r = xsimd::fnma(n, vf(1.428606765330187045e-06f), r);
+  vf p = xsimd::fma(vf(1.0f / 720.0f), r, vf(1.0f / 120.0f));
+  p = xsimd::fma(p, r, vf(1.0f / 24.0f));
+  p = xsimd::fma(p, r, vf(1.0f / 6.0f));
+  p = xsimd::fma(p, r, vf(0.5f));
+  p = xsimd::fma(p, r, vf(1.0f));
+  p = xsimd::fma(p, r, vf(1.0f));
+  const xsimd::batch<int32_t> e = (xsimd::to_int(n) + xsimd::batch<int32_t>(127)) << 23;
+  return p * xsimd::bitwise_cast<vf>(e);
+}
 // erf by Abramowitz & Stegun 7.1.26 (Handbook of Mathematical Functions,
 // 1964): erf(|z|) = 1 - t (a1 + t (a2 + t (a3 + t (a4 + t a5)))) e^(-z^2),
-// t = 1 / (1 + p |z|), |error| <= 1.5e-7 in exact arithmetic, 5.0e-7 in
+// t = 1 / (1 + p |z|), |error| <= 1.5e-7 in exact arithmetic, 5.3e-7 in
 // float32 (the 1 - ... cancels for small |z|). One branch-free formula with
-// one division and one exp: xsimd::erf evaluates two kernels, two
+// one division and one exp (v_exp_small_neg: |z| is clamped to 4, where erf
+// rounds to 1, so e^(-z^2) needs no range checks; xsimd::exp's were 0.53 of
+// GELU's 0.83 ns per float, the whole GELU now 0.67, 2-core Zen 3; inside
+// the GEMM epilogue 3->16 s2 @384x1248 and 16->16 @192x624 with GELU took
+// 0.95 and 0.97 of the time): xsimd::erf evaluates two kernels, two
 // polynomial ratios and branches on the vector's mix. Inside GELU it is as
 // accurate (4.8e-7 absolute against the scalar specification) and S-gwc
 // spends ~20 ms of ~220 ms in GELU epilogues with xsimd::erf
 // (bench/RESULTS.md, 2026-12-22, Zen 3).
 ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
-  const vf az = xsimd::abs(z);
+  const vf az = xsimd::min(xsimd::abs(z), vf(4.0f));  // erf(4) rounds to 1
   const vf t = vf(1.0f) / xsimd::fma(vf(0.3275911f), az, vf(1.0f));
   vf p = xsimd::fma(vf(1.061405429f), t, vf(-1.453152027f));
   p = xsimd::fma(p, t, vf(1.421413741f));
   p = xsimd::fma(p, t, vf(-0.284496736f));
   p = xsimd::fma(p, t, vf(0.254829592f));
-  const vf r = xsimd::fnma(p * t, xsimd::exp(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
+  const vf r = xsimd::fnma(p * t, v_exp_small_neg(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
   return xsimd::select(z < vf(0.0f), -r, r);
 }
 ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
