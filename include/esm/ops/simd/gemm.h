@@ -387,9 +387,10 @@ struct GemmTask {
 // measured 1.07-1.16x slower). Same-process A/B, 2-core Zen 3, min of 10
 // alternating calls, caches flushed, packed / in place, the 3x3 s2 convs of
 // S/M/L with >= 8 panels (24->32 @96x312 ... 48->64 @96x312, 32->48
-// @192x624, 3-d 24->40 and 40->72): 0.81-0.96 on one thread, 0.84-0.96 on
-// two; a 4-panel control (never packed) 0.99-1.01. So the overlap of
-// non-neighbours is left alone on purpose.
+// @192x624, 3-d 24->40 and 40->72): 0.81-0.95 on one thread, 0.84-0.96 on
+// two; the 3->32 stem (K = 27) 1.01-1.03; a 4-panel control (never packed)
+// 0.99-1.01 (bench/RESULTS.md). So the overlap of non-neighbours is left
+// alone on purpose.
 inline bool rows_packable(const std::vector<int64_t>& koff) {
   for (std::size_t k = 1; k < koff.size(); ++k)
     if (std::abs(koff[k] - koff[k - 1]) < kNR) return false;
