@@ -128,14 +128,8 @@ inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, in
 
 namespace detail {
 
-inline Scratch& scratch_buffer() {
-  thread_local Scratch s;
-  return s;
-}
-inline Scratch& scratch_weights() {
-  thread_local Scratch s;
-  return s;
-}
+inline Scratch& scratch_buffer() { return thread_scratch<ScratchUse::ConvInput>(); }
+inline Scratch& scratch_weights() { return thread_scratch<ScratchUse::ConvWeights>(); }
 
 // Whether a conv called now runs on one thread: one thread in all, or
 // inside a parallel region (a paired run's branch), where nested regions

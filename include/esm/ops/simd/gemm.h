@@ -412,10 +412,7 @@ inline GemmPlan& this_thread_plan() {
   return plan;
 }
 // This thread's copy of a tile's B rows (a tail tile, or a packed tile).
-inline Scratch& this_thread_tile_copy() {
-  thread_local Scratch s;
-  return s;
-}
+inline Scratch& this_thread_tile_copy() { return thread_scratch<ScratchUse::TileCopy>(); }
 
 }  // namespace detail
 

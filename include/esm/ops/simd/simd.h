@@ -294,6 +294,16 @@ class Scratch {
   std::size_t cap_ = 0;
 };
 
+// The calling thread's Scratch for one use (kept between calls: no
+// allocation in steady state). Inside a parallel region each thread gets
+// its own.
+enum class ScratchUse { ConvInput, ConvWeights, TileCopy };
+template <ScratchUse U>
+inline Scratch& thread_scratch() {
+  thread_local Scratch s;
+  return s;
+}
+
 }  // namespace simd
 }  // namespace ops
 }  // namespace esm
