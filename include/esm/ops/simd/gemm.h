@@ -529,6 +529,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   const std::vector<detail::GemmTask>& tasks = pl.tasks;
   const int64_t k_max = pl.k_max;
   const bool parallel = pl.parallel, panel_outer = pl.panel_outer;
+  (void)parallel;  // unused without OpenMP
   const int64_t ntasks = static_cast<int64_t>(tasks.size());
   const int64_t nphases = static_cast<int64_t>(c.num_phases);
   const int64_t ldy = c.OD * c.OH * c.OW;
