@@ -131,6 +131,19 @@ namespace detail {
 inline Scratch& scratch_buffer() { return thread_scratch<ScratchUse::ConvInput>(); }
 inline Scratch& scratch_weights() { return thread_scratch<ScratchUse::ConvWeights>(); }
 
+// Floats of a GEMM's input buffer: `planes` phase-split planes of layout b,
+// then a slack past them that a q tile's kNR-wide loads at a row end read.
+inline int64_t gemm_buffer_floats(const PhaseBuffer& b, int64_t planes) {
+  return planes * b.plane() + kNR + b.Lc[2] + 64;
+}
+// This thread's input buffer (scratch_buffer) for that, its slack zeroed.
+inline float* gemm_buffer(const PhaseBuffer& b, int64_t planes) {
+  const int64_t used = planes * b.plane(), n = gemm_buffer_floats(b, planes);
+  float* buf = scratch_buffer().get(static_cast<std::size_t>(n));
+  std::memset(buf + used, 0, sizeof(float) * static_cast<std::size_t>(n - used));
+  return buf;
+}
+
 // Whether a conv called now runs on one thread: one thread in all, or
 // inside a parallel region (a paired run's branch), where nested regions
 // are inactive.
@@ -456,7 +469,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
         // a repeated call grows none of them on any thread.
         err.run([&] {
           const PhaseBuffer b0 = phase_buffer_for(g, pc, 0, pc.chunk);
-          const int64_t len0 = planes * b0.plane() + kNR + b0.Lc[2] + 64;
+          const int64_t len0 = detail::gemm_buffer_floats(b0, planes);
           float* buf0 = detail::scratch_buffer().get(static_cast<std::size_t>(len0));
           if (cout_g == 1) {
             detail::one_output_channel_taps().reserve(static_cast<std::size_t>(K));
@@ -473,9 +486,7 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
           err.run([&] {
             const int64_t o0 = ci * pc.chunk, n_out = std::min(pc.chunk, pc.rows_total - o0);
             const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
-            const int64_t plane = b.plane(), slack = kNR + b.Lc[2] + 64;
-            float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-            std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+            float* buf = detail::gemm_buffer(b, planes);
             if (cout_g == 1) {  // fills the chunk and runs it on this thread (inside the region)
               detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, planes * b.rows_per_channel(), pc, o0,
                                               n_out);
@@ -483,8 +494,8 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
             }
             fill_phase_rows(x, b, buf, 0, planes * b.rows_per_channel());
             GemmConv& c = GemmConv::workspace(1);  // this thread's
-            detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act,
-                                     y);
+            detail::setup_phase_gemm(c, g, b, pc.cd, o0, n_out, buf, detail::gemm_buffer_floats(b, planes), Ap,
+                                     gstride, bias, act, y);
             run_gemm_conv(c);  // inside the region: on this thread
           });
         }
@@ -499,17 +510,15 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
   for (int64_t o0 = 0; o0 < rows_total; o0 += chunk) {
     const int64_t n_out = std::min(chunk, rows_total - o0);
     const PhaseBuffer b = phase_buffer_for(g, pc, o0, n_out);
-    const int64_t plane = b.plane();
-    const int64_t slack = kNR + b.Lc[2] + 64;
-    float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-    std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+    float* buf = detail::gemm_buffer(b, planes);
     const int64_t nfill = planes * b.rows_per_channel();
     if (cout_g == 1 && G == 1) {
       detail::conv_one_output_channel(x, w, bias, y, g, act, b, buf, nfill, pc, o0, n_out);
       continue;
     }
     GemmConv& c = GemmConv::workspace(1);  // this thread's, reused: no allocation in steady state
-    detail::setup_phase_gemm(c, g, b, cd, o0, n_out, buf, planes * plane + slack, Ap, gstride, bias, act, y);
+    detail::setup_phase_gemm(c, g, b, cd, o0, n_out, buf, detail::gemm_buffer_floats(b, planes), Ap, gstride, bias,
+                             act, y);
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t npack = o0 == 0 ? G * panels : 0;
     run_gemm_conv(c, nfill + npack, [&](int64_t i) {
@@ -570,15 +579,13 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
     b.Lc[d] = PL[d] + g.in[d] + PR[d];
   }
   const int64_t plane = b.plane();
-  const int64_t slack = kNR + b.Lc[2] + 64;
   const int64_t planes = g.n * g.cin;
-  float* buf = detail::scratch_buffer().get(static_cast<std::size_t>(planes * plane + slack));
-  std::memset(buf + planes * plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
+  float* buf = detail::gemm_buffer(b, planes);
 
   GemmConv& c = GemmConv::workspace(2);  // this thread's, reused: no allocation in steady state
   c.N = g.n, c.G = G, c.cout_g = cout_g;
   c.X = buf;
-  c.x_len = planes * plane + slack;
+  c.x_len = detail::gemm_buffer_floats(b, planes);
   c.x_block = cin_g * plane;
   c.slice = b.Lc[1] * b.Lc[2];
   c.row = b.Lc[2];

@@ -402,7 +402,7 @@ inline bool rows_packable(const std::vector<int64_t>& koff) {
 // allocates nothing.
 struct GemmPlan {
   std::vector<int64_t> tiles_of, koff_max;  // per phase: q tiles, largest B row offset
-  std::vector<char> apart;                  // per phase: rows_packable(koff)
+  std::vector<char> packable;               // per phase: rows_packable(koff)
   std::vector<GemmTask> tasks;
   int64_t tiles_max = 0, k_max = 0;
   bool parallel = false, panel_outer = false;
@@ -411,8 +411,13 @@ inline GemmPlan& this_thread_plan() {
   thread_local GemmPlan plan;
   return plan;
 }
-// This thread's copy of a tile's B rows (a tail tile, or a packed tile).
-inline Scratch& this_thread_tile_copy() { return thread_scratch<ScratchUse::TileCopy>(); }
+// This thread's copy of a tile's B rows (a tail tile, or a packed tile),
+// sized for K up to k_max (a repeated call never grows it).
+inline Scratch& this_thread_tile_copy(int64_t k_max) {
+  Scratch& s = thread_scratch<ScratchUse::TileCopy>();
+  s.get(static_cast<std::size_t>(std::max<int64_t>(k_max, 1) * kNR));
+  return s;
+}
 
 }  // namespace detail
 
@@ -423,7 +428,7 @@ constexpr double kParallelMinMacs = 2e6;
 
 namespace detail {
 // run_gemm_conv's schedule for `c` into `pl`: per-phase tiles, B row
-// offsets and apartness, the loop order and the task list (tiles_max 0: no
+// offsets and packability, the loop order and the task list (tiles_max 0: no
 // output). Computes nothing; reserve_gemm_conv uses it to size a thread's
 // storage ahead of a call.
 inline void plan_gemm_conv(const GemmConv& c, GemmPlan& pl) {
@@ -439,14 +444,14 @@ inline void plan_gemm_conv(const GemmConv& c, GemmPlan& pl) {
   std::vector<int64_t>& tiles_of = pl.tiles_of;
   std::vector<int64_t>& koff_max = pl.koff_max;
   std::vector<GemmTask>& tasks = pl.tasks;
-  std::vector<char>& apart = pl.apart;
+  std::vector<char>& packable = pl.packable;
   tiles_of.assign(c.num_phases, 0);
   koff_max.assign(c.num_phases, 0);
-  apart.assign(c.num_phases, 1);
+  packable.assign(c.num_phases, 1);
   for (std::size_t i = 0; i < c.num_phases; ++i) {
     const GemmPhase& P = c.phases[i];
     for (int64_t o : P.koff) koff_max[i] = std::max(koff_max[i], o);
-    apart[i] = rows_packable(P.koff) ? 1 : 0;
+    packable[i] = rows_packable(P.koff) ? 1 : 0;
     k_max = std::max(k_max, P.K);
     if (P.UD <= 0 || P.UH <= 0 || P.UW <= 0) continue;
     const int64_t qlen = (P.UH - 1) * c.row + P.UW;
@@ -508,8 +513,9 @@ inline void plan_gemm_conv(const GemmConv& c, GemmPlan& pl) {
 // take whole chunks calls it for the largest chunk on every thread, so that
 // no call grows it, whichever chunks the dynamic schedule hands out.
 inline void reserve_gemm_conv(const GemmConv& c) {
-  detail::plan_gemm_conv(c, detail::this_thread_plan());
-  detail::this_thread_tile_copy().get(static_cast<std::size_t>(std::max<int64_t>(detail::this_thread_plan().k_max, 1) * kNR));
+  detail::GemmPlan& pl = detail::this_thread_plan();
+  detail::plan_gemm_conv(c, pl);
+  detail::this_thread_tile_copy(pl.k_max);
 }
 
 // Runs the problem with OpenMP, in one parallel region: first prep(i) for
@@ -525,7 +531,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
   if (pl.tiles_max == 0) return;  // no output: nothing to prepare either
   const std::vector<int64_t>& tiles_of = pl.tiles_of;
   const std::vector<int64_t>& koff_max = pl.koff_max;
-  const std::vector<char>& apart = pl.apart;
+  const std::vector<char>& packable = pl.packable;
   const std::vector<detail::GemmTask>& tasks = pl.tasks;
   const int64_t k_max = pl.k_max;
   const bool parallel = pl.parallel, panel_outer = pl.panel_outer;
@@ -550,8 +556,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
     // This thread's copy of a tail tile, sized here by every thread of the
     // team (which thread gets the tail task varies): a repeated call then
     // never grows it, on any thread.
-    Scratch& packed = detail::this_thread_tile_copy();
-    packed.get(static_cast<std::size_t>(std::max<int64_t>(k_max, 1) * kNR));
+    Scratch& packed = detail::this_thread_tile_copy(k_max);
     detail::TileSeg seg[kNR + 1];
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
@@ -636,7 +641,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             }
 #endif
             int64_t p = T.p0;
-            if (ESM_GEMM_PACK_TILES && ko && apart[static_cast<std::size_t>(ph)] && P.K >= detail::kPackMinK &&
+            if (ESM_GEMM_PACK_TILES && ko && packable[static_cast<std::size_t>(ph)] && P.K >= detail::kPackMinK &&
                 T.p1 - T.p0 >= detail::kPackMinPanels && c.cout_g - p * kMR >= kMR) {
               float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
               detail::run_tile_packing(P.K, Ag + p * P.K * kMR, Bt, ko, bp, bias_g ? bias_g + p * kMR : nullptr, c.act,
