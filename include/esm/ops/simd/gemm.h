@@ -232,11 +232,11 @@ constexpr int64_t kPackMinPanels = 8, kPackMinK = 16;
 template <int R>
 ESM_ALWAYS_INLINE void tile_step(const float* ESM_RESTRICT a, const float* ESM_RESTRICT b, vf (&c)[R][kNV]) {
   vf bv[kNV];
-  for (int v = 0; v < kNV; ++v) bv[v] = vload(b + v * kW);
-  for (int r = 0; r < R; ++r) {
+  unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { bv[v] = vload(b + v * kW); });
+  unroll<R>([&](auto r) ESM_INLINE_LAMBDA {
     const vf ar = vset(a[r]);
-    for (int v = 0; v < kNV; ++v) c[r][v] = vfma(ar, bv[v], c[r][v]);
-  }
+    unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vfma(ar, bv[v], c[r][v]); });
+  });
 }
 
 // acc[r][v] = sum_k A[k*kMR + r] * B[koff[k] + v*kW + lane]
@@ -248,8 +248,7 @@ template <int R>
 ESM_ALWAYS_INLINE void tile_accumulate(int64_t K, const float* ESM_RESTRICT A, const float* ESM_RESTRICT B,
                                        const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV]) {
   constexpr int U = R * kNV >= 8 ? 1 : (8 + R * kNV - 1) / (R * kNV);
-  for (int r = 0; r < R; ++r)
-    for (int v = 0; v < kNV; ++v) c[r][v] = vzero();
+  unroll<R>([&](auto r) ESM_INLINE_LAMBDA { unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vzero(); }); });
   if constexpr (U == 1) {
     if (koff) {
       ESM_GCC_UNROLL(ESM_KUNROLL)
@@ -289,22 +288,22 @@ struct TileStore {
   ESM_ALWAYS_INLINE void operator()() const {
     if (direct) {
       float* y0 = y + seg[0].ypos;
-      for (int r = 0; r < R; ++r) {
+      unroll<R>([&](auto r) ESM_INLINE_LAMBDA {
         const vf b = vset(bias ? bias[r] : 0.0f);
-        for (int v = 0; v < kNV; ++v) vstore(y0 + r * ldy + v * kW, act_v<A>(vadd(c[r][v], b)));
+        unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { vstore(y0 + r * ldy + v * kW, act_v<A>(vadd(c[r][v], b))); });
 #if defined(__GNUC__) || defined(__clang__)
         // The next tile's output lines (the same rows, kNR further): large
         // outputs are write-allocate misses, which this overlaps with compute.
         for (int v = 0; v < kNV; ++v) __builtin_prefetch(y0 + r * ldy + kNR + v * kW, 1, 3);
 #endif
-      }
+      });
       return;
     }
     alignas(64) float t[R][kNR];
-    for (int r = 0; r < R; ++r) {
+    unroll<R>([&](auto r) ESM_INLINE_LAMBDA {
       const vf b = vset(bias ? bias[r] : 0.0f);
-      for (int v = 0; v < kNV; ++v) vstore(t[r] + v * kW, act_v<A>(vadd(c[r][v], b)));
-    }
+      unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { vstore(t[r] + v * kW, act_v<A>(vadd(c[r][v], b))); });
+    });
     for (int s = 0; s < nseg; ++s) {
       const TileSeg& g = seg[s];
       for (int r = 0; r < R; ++r) {
@@ -337,22 +336,21 @@ inline void run_tile_packing(int64_t K, const float* A, const float* B, const in
                              const float* bias, Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg,
                              bool direct, int64_t ystep) {
   vf c[kMR][kNV];
-  for (int r = 0; r < kMR; ++r)
-    for (int v = 0; v < kNV; ++v) c[r][v] = vzero();
+  unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA { unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vzero(); }); });
   ESM_GCC_UNROLL(ESM_KUNROLL)
   for (int64_t k = 0; k < K; ++k) {
     const float* b = B + koff[k];
     float* ESM_RESTRICT d = bp + k * kNR;
     vf bv[kNV];
-    for (int v = 0; v < kNV; ++v) {
+    unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA {
       bv[v] = vload(b + v * kW);
       vstore(d + v * kW, bv[v]);
-    }
+    });
     const float* a = A + k * kMR;
-    for (int r = 0; r < kMR; ++r) {
+    unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA {
       const vf ar = vset(a[r]);
-      for (int v = 0; v < kNV; ++v) c[r][v] = vfma(ar, bv[v], c[r][v]);
-    }
+      unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vfma(ar, bv[v], c[r][v]); });
+    });
   }
   with_activation(act, TileStore<kMR>{c, bias, y, ldy, seg, nseg, direct, ystep});
 }

@@ -27,6 +27,8 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
+#include <type_traits>
+#include <utility>
 
 #if defined(ESM_HAVE_XSIMD)
 // GCC 12 reports -Wuninitialized false positives inside its own AVX-512
@@ -46,9 +48,11 @@
 
 #if defined(__GNUC__) || defined(__clang__)
 #define ESM_ALWAYS_INLINE inline __attribute__((always_inline))
+#define ESM_INLINE_LAMBDA __attribute__((always_inline))
 #define ESM_RESTRICT __restrict__
 #else
 #define ESM_ALWAYS_INLINE inline
+#define ESM_INLINE_LAMBDA
 #define ESM_RESTRICT
 #endif
 
@@ -198,6 +202,22 @@ ESM_SIMD_SCALAR_ACT(v_sigmoid, ::esm::sigmoid)
 ESM_SIMD_SCALAR_ACT(v_silu, ::esm::silu)
 #undef ESM_SIMD_SCALAR_ACT
 #endif
+
+// unroll<N>(f) calls f(std::integral_constant<int, 0>{}) ... f(<N - 1>),
+// unrolled in the source. The GEMM micro-kernel (gemm.h) indexes its
+// accumulator array only through it: with `for` loops over its rows and
+// vectors GCC 12 kept the array on the stack (zeroed there before the K
+// loop, stored after it, reloaded by the epilogue: 36 memory operations a
+// tile), since its scalar replacement of aggregates runs before such loops
+// are unrolled; with constant indices the accumulators stay in registers.
+template <class F, int... I>
+ESM_ALWAYS_INLINE void unroll_each(F&& f, std::integer_sequence<int, I...>) {
+  (f(std::integral_constant<int, I>{}), ...);
+}
+template <int N, class F>
+ESM_ALWAYS_INLINE void unroll(F&& f) {
+  unroll_each(f, std::make_integer_sequence<int, N>{});
+}
 
 // Micro-kernel tile: kMR output channels x kNR = kNV * kW output positions.
 #if defined(ESM_HAVE_XSIMD) && (defined(__AVX512F__) || defined(__aarch64__))
