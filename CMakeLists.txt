@@ -63,12 +63,13 @@ if(CMAKE_BUILD_TYPE STREQUAL "Release")
   target_compile_options(esm_build_flags INTERFACE -O3)
 endif()
 if(ESM_SANITIZE)
-  # Every UBSan check stops the program, except shift-exponent, which is
-  # recoverable so that tests/sanitizers/ubsan.supp can name the one known
-  # stb_image 2.27 case; halt_on_error=1 (the tests' UBSAN_OPTIONS, below)
-  # still stops at any other shift-exponent report.
+  # Every UBSan check stops the program, except shift-exponent and
+  # signed-integer-overflow, which are recoverable so that
+  # tests/sanitizers/ubsan.supp can name the two known stb_image 2.27 cases;
+  # halt_on_error=1 (the tests' UBSAN_OPTIONS, below) still stops at any
+  # other report of either.
   target_compile_options(esm_build_flags INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer
-                         -fno-sanitize-recover=all -fsanitize-recover=shift-exponent)
+                         -fno-sanitize-recover=all -fsanitize-recover=shift-exponent,signed-integer-overflow)
   target_link_options(esm_build_flags INTERFACE -fsanitize=address,undefined)
 endif()
 

@@ -46,7 +46,7 @@ if [ -z "$CXX" ] || ! probe; then
 fi
 
 FLAGS=(-std=c++17 -g -O1 -fno-omit-frame-pointer -Wall -Wextra
-       -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -fsanitize-recover=shift-exponent
+       -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -fsanitize-recover=shift-exponent,signed-integer-overflow
        -Iinclude -Itests/fuzz -I/usr/include/stb -DESM_HAVE_STB=1)
 for t in "${TARGETS[@]}"; do
   if [ ! -x "$OUT/$t" ] || [ -n "$(find include tests/fuzz -newer "$OUT/$t" -name '*.h' -o -newer "$OUT/$t" -name "$t.cpp" | head -1)" ]; then
@@ -56,8 +56,9 @@ for t in "${TARGETS[@]}"; do
 done
 
 export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1:allocator_may_return_null=0}
-# shift-exponent is recoverable only so that tests/sanitizers/ubsan.supp can
-# name the one known stb_image 2.27 case; halt_on_error=1 stops at any other.
+# shift-exponent and signed-integer-overflow are recoverable only so that
+# tests/sanitizers/ubsan.supp can name the two known stb_image 2.27 cases;
+# halt_on_error=1 stops at any other.
 export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1:suppressions=$PWD/tests/sanitizers/ubsan.supp}
 status=0
 summary=()

@@ -10,7 +10,7 @@
 #
 # ASan runs with leak detection on; UBSan stops at the first report
 # (-fno-sanitize-recover=all and halt_on_error=1, from ESM_SANITIZE in
-# CMakeLists.txt), except the one stb_image case in tests/sanitizers/ubsan.supp.
+# CMakeLists.txt), except the two stb_image cases in tests/sanitizers/ubsan.supp.
 # ESM_ASAN_BUILD_DIR / ESM_TSAN_BUILD_DIR replace the build folders.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -704,7 +704,7 @@ TEST_CASE("fuzz findings: the saved inputs replay cleanly") {
   int replayed = 0;
   for (const char* name : {"regress_jpeg_dht_codes.bin", "regress_pnm16_rgb_to_grey.bin",
                            "regress_pnm_header_overflow.bin", "regress_jpeg_undefined_huffman.bin",
-                           "regress_jpeg_scan_out_of_bits.bin"}) {
+                           "regress_jpeg_scan_out_of_bits.bin", "regress_jpeg_dc_overflow.bin"}) {
     CAPTURE(name);
     const Bytes raw = slurp(dir + name);
     REQUIRE(raw.size() > 1);
@@ -726,7 +726,7 @@ TEST_CASE("fuzz findings: the saved inputs replay cleanly") {
     }
     ++replayed;
   }
-  CHECK(replayed == 5);
+  CHECK(replayed == 6);
 }
 
 TEST_CASE("fuzz finding: 16-bit PNM is refused (stb 2.27 byte-swaps it and mis-sizes its grey conversion)") {
