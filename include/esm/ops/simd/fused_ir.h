@@ -113,7 +113,6 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
   const int64_t Lc1_full = ceil_div(H + 2 * pad, s), Lc2 = ceil_div(W + 2 * pad, s);
   const int64_t reach = (k - 1) / s + 1;
   const int64_t Lc1 = std::min(B + reach, Lc1_full);  // rows per phase plane of a band
-  const int64_t plane_max = s * s * Lc1 * Lc2;
   const int64_t slack = 4 * kW + Lc2 + 64;
   const int64_t ntap = k * k;
   // Rows of phase p1 that a band of n_out output rows reads: taps i = p1,
@@ -171,7 +170,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         for (int64_t c = 0; c < mid; ++c)
           std::memset(hb + c * hs + plane, 0, sizeof(float) * static_cast<std::size_t>(hs - plane));
       } else {
-        pb = t_p.get(static_cast<std::size_t>(plane_max + slack));
+        pb = t_p.get(static_cast<std::size_t>(plane + slack));
         std::memset(pb + plane, 0, sizeof(float) * static_cast<std::size_t>(slack));
       }
       if (proj) db = t_d.get(static_cast<std::size_t>(mid * uncrowded_stride(B * OW)));
@@ -231,7 +230,7 @@ inline void pw_dw_fused(const float* x, const float* wa, const float* ba, Activa
         // Depthwise over the band.
         const int64_t ds = rows_crowd_l1(n_out * OW, mid) ? uncrowded_stride(n_out * OW) : n_out * OW;
         for (int64_t c = 0; c < mid; ++c) {
-          const float* src = hb ? hb + c * hs : pb;
+          const float* src = expand ? hb + c * hs : pb;
           if (!expand) fill_phase_rows(x + c * HW, b, pb, 0, b.rows_per_channel());  // x's rows, split
           float* dst = proj ? db + c * ds : y + (c * OH + o0) * OW;
           detail::DwChannel ch{src, toff, wb + c * ntap, ntap, bb ? bb[c] : 0.0f, dst, n_out, OW, Lc2};

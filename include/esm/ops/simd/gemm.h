@@ -230,13 +230,22 @@ constexpr int64_t kPackMinPanels = 8, kPackMinK = 16;
 
 // One k step: c[r][v] += A[k*kMR + r] * b[v*kW + lane].
 template <int R>
-ESM_ALWAYS_INLINE void tile_step(const float* ESM_RESTRICT a, const float* ESM_RESTRICT b, vf (&c)[R][kNV]) {
-  vf bv[kNV];
-  unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { bv[v] = vload(b + v * kW); });
+ESM_ALWAYS_INLINE void tile_zero(vf (&c)[R][kNV]) {
+  unroll<R>([&](auto r) ESM_INLINE_LAMBDA { unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vzero(); }); });
+}
+// c[r][v] += a[r] * bv[v]: one k step on B vectors already loaded.
+template <int R>
+ESM_ALWAYS_INLINE void tile_fma(const float* ESM_RESTRICT a, const vf (&bv)[kNV], vf (&c)[R][kNV]) {
   unroll<R>([&](auto r) ESM_INLINE_LAMBDA {
     const vf ar = vset(a[r]);
     unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vfma(ar, bv[v], c[r][v]); });
   });
+}
+template <int R>
+ESM_ALWAYS_INLINE void tile_step(const float* ESM_RESTRICT a, const float* ESM_RESTRICT b, vf (&c)[R][kNV]) {
+  vf bv[kNV];
+  unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { bv[v] = vload(b + v * kW); });
+  tile_fma<R>(a, bv, c);
 }
 
 // acc[r][v] = sum_k A[k*kMR + r] * B[koff[k] + v*kW + lane]
@@ -248,7 +257,7 @@ template <int R>
 ESM_ALWAYS_INLINE void tile_accumulate(int64_t K, const float* ESM_RESTRICT A, const float* ESM_RESTRICT B,
                                        const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV]) {
   constexpr int U = R * kNV >= 8 ? 1 : (8 + R * kNV - 1) / (R * kNV);
-  unroll<R>([&](auto r) ESM_INLINE_LAMBDA { unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vzero(); }); });
+  tile_zero<R>(c);
   if constexpr (U == 1) {
     if (koff) {
       ESM_GCC_UNROLL(ESM_KUNROLL)
@@ -336,7 +345,7 @@ inline void run_tile_packing(int64_t K, const float* A, const float* B, const in
                              const float* bias, Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg,
                              bool direct, int64_t ystep) {
   vf c[kMR][kNV];
-  unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA { unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vzero(); }); });
+  tile_zero<kMR>(c);
   ESM_GCC_UNROLL(ESM_KUNROLL)
   for (int64_t k = 0; k < K; ++k) {
     const float* b = B + koff[k];
@@ -346,11 +355,7 @@ inline void run_tile_packing(int64_t K, const float* A, const float* B, const in
       bv[v] = vload(b + v * kW);
       vstore(d + v * kW, bv[v]);
     });
-    const float* a = A + k * kMR;
-    unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA {
-      const vf ar = vset(a[r]);
-      unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { c[r][v] = vfma(ar, bv[v], c[r][v]); });
-    });
+    tile_fma<kMR>(A + k * kMR, bv, c);
   }
   with_activation(act, TileStore<kMR>{c, bias, y, ldy, seg, nseg, direct, ystep});
 }
