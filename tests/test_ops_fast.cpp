@@ -52,6 +52,7 @@ struct Case {
   Activation act = Activation::None;
   bool bias = true;
   ConvPath expect = ConvPath::None;  // None: don't check which fast path ran
+  bool winograd = true;              // false: the Winograd path switched off (ScopedWinograd)
 };
 
 bool is3d(ConvOp op) { return op == ConvOp::Conv3d || op == ConvOp::ConvTranspose3d; }
@@ -185,6 +186,7 @@ void check_fast_case(const Case& c, uint64_t seed = 7) {
   for (int64_t i = 0; i < y.t.numel(); ++i) y.t.data<float>()[i] = std::nanf("");
   {
     ops::ScopedPathPolicy force(PathPolicy::ForceFast);
+    ops::ScopedWinograd wino(c.winograd);
     run_dispatch(c, in.x, in.w, bp, y.t);
   }
   const ConvPath ran = ops::last_conv_path(c.op);
@@ -234,16 +236,25 @@ Case expect(Case c, ConvPath p) {
   c.expect = p;
   return c;
 }
+// The same case with the Winograd path switched off: a 3x3 stride-1 conv
+// that Auto runs as Winograd reaches the implicit GEMM this way.
+Case no_winograd(Case c) {
+  c.winograd = false;
+  return c;
+}
 
 }  // namespace
 
 TEST_CASE("fast conv2d: dense and grouped convs match the reference") {
-  const ConvPath G = ConvPath::Gemm, P = ConvPath::Pointwise;
+  const ConvPath G = ConvPath::Gemm, P = ConvPath::Pointwise, WG = ConvPath::Winograd;
   const Activation A0 = Activation::None, GE = Activation::GELU, SI = Activation::SiLU, R6 = Activation::ReLU6;
   const std::vector<Case> cases = {
       // 3x3 stride 1 pad 1: the bulk of ESMStereo's 2-d FLOPs (odd sizes, W not a multiple of the SIMD width)
       expect(c2("3x3 32->32 13x37 gelu", 1, 32, 32, 13, 37, 3, 3, {1, 1}, {1, 1}, 1, GE), G),
-      expect(c2("3x3 64->64 24x78", 1, 64, 64, 24, 78, 3, 3, {1, 1}, {1, 1}, 1, A0, false), G),
+      expect(no_winograd(c2("3x3 64->64 24x78", 1, 64, 64, 24, 78, 3, 3, {1, 1}, {1, 1}, 1, A0, false)), G),
+      expect(c2("3x3 64->64 24x78 (winograd)", 1, 64, 64, 24, 78, 3, 3, {1, 1}, {1, 1}, 1, A0, false), WG),
+      expect(c2("3x3 16->24 N=2 33x35 gelu (winograd)", 2, 16, 24, 33, 35, 3, 3, {1, 1}, {1, 1}, 1, GE), WG),
+      expect(c2("3x3 8->8 p0 36x41 silu (winograd)", 1, 8, 8, 36, 41, 3, 3, {1, 1}, {0, 0}, 1, SI), WG),
       expect(c2("3x3 136->64 12x20 (conv)", 1, 136, 64, 12, 20, 3, 3, {1, 1}, {1, 1}, 1, GE, false), G),
       expect(c2("3x3 16->16 N=2 31x9", 2, 16, 16, 31, 9, 3, 3, {1, 1}, {1, 1}, 1, GE), G),
       expect(c2("3x3 16->1 (tail) 17x45", 1, 16, 1, 17, 45, 3, 3, {1, 1}, {1, 1}, 1, A0), G),
@@ -389,8 +400,15 @@ TEST_CASE("fast paths: empty batch and ESMStereo-size layers") {
   // A few layers at their real KITTI sizes (1/8 .. 1/32: many tasks, tails, long K).
   check_fast_case(expect(c2("1x1 720->120 12x39", 1, 720, 120, 12, 39, 1, 1, {1, 1}, {0, 0}, 1, Activation::None,
                             false), ConvPath::Pointwise));
-  check_fast_case(expect(c2("3x3 48->48 48x156 gelu", 1, 48, 48, 48, 156, 3, 3, {1, 1}, {1, 1}, 1,
-                            Activation::GELU, false), ConvPath::Gemm));
+  check_fast_case(expect(no_winograd(c2("3x3 48->48 48x156 gelu", 1, 48, 48, 48, 156, 3, 3, {1, 1}, {1, 1}, 1,
+                                        Activation::GELU, false)),
+                         ConvPath::Gemm));
+  check_fast_case(expect(c2("3x3 48->48 48x156 gelu", 1, 48, 48, 48, 156, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU,
+                            false),
+                         ConvPath::Winograd));
+  check_fast_case(expect(c2("3x3 16->16 192x624 gelu", 1, 16, 16, 192, 624, 3, 3, {1, 1}, {1, 1}, 1,
+                            Activation::GELU, false),
+                         ConvPath::Winograd));
   check_fast_case(expect(c2("dw 5x5 720 24x78 silu", 1, 720, 720, 24, 78, 5, 5, {1, 1}, {2, 2}, 720,
                             Activation::SiLU, false), ConvPath::Depthwise));
 }
@@ -426,10 +444,88 @@ TEST_CASE("fast conv: chunked phase buffer (bounded scratch) gives the same resu
   }
 }
 
+// Winograd F(2x2, 3x3) called directly (any size the dispatcher would
+// leave to the GEMM too): odd and tiny extents (one tile, a partial last
+// tile row and column, W below a SIMD vector), pads 0..2, channel counts
+// that are not multiples of the micro-kernel's rows, no bias, every
+// activation; the output poisoned and guarded (every element written,
+// nothing past it).
+TEST_CASE("fast conv2d: Winograd F(2x2, 3x3) matches the reference") {
+  const std::vector<Case> cases = {
+      c2("1x1 out", 1, 3, 5, 1, 1, 3, 3, {1, 1}, {1, 1}),
+      c2("3x3 in p0", 1, 4, 4, 3, 3, 3, 3, {1, 1}, {0, 0}),
+      c2("odd 5->7", 1, 5, 7, 13, 11, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
+      c2("N=3 9->13 p2", 3, 9, 13, 10, 29, 3, 3, {1, 1}, {2, 2}, 1, Activation::SiLU, false),
+      c2("pad h0 w1", 1, 8, 6, 9, 50, 3, 3, {1, 1}, {0, 1}, 1, Activation::ReLU6),
+      c2("W=2 H=40", 1, 16, 16, 40, 2, 3, 3, {1, 1}, {1, 1}, 1, Activation::ReLU),
+      c2("wide 1x131", 1, 12, 17, 1, 131, 3, 3, {1, 1}, {1, 1}, 1, Activation::Sigmoid),
+      c2("many tiles 40->16", 1, 40, 16, 37, 203, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
+      c2("136->64 (block of one kNR)", 1, 136, 64, 12, 20, 3, 3, {1, 1}, {1, 1}, 1, Activation::None),
+  };
+  const int saved = esm::num_threads();
+  for (const Case& c : cases) {
+    CAPTURE(c.name);
+    const Inputs in = make_inputs(c, 31);
+    const Tensor* bp = c.bias ? &in.b : nullptr;
+    const Shape s = out_shape(c);
+    Tensor want = Tensor::zeros(s);
+    run_ref(c, in.x, in.w, bp, want);
+    const esm::ops::detail::ConvGeom g = geom_of(c);
+    REQUIRE(ops::simd::winograd_supported(g));
+    Tensor first;
+    for (int threads : {1, 2}) {
+      CAPTURE(threads);
+      esm::set_num_threads(threads);
+      esm_test::Guarded y(s);
+      for (int64_t i = 0; i < y.t.numel(); ++i) y.t.data<float>()[i] = std::nanf("");
+      ops::simd::conv_winograd(in.x.data<float>(), in.w.data<float>(), bp ? bp->data<float>() : nullptr,
+                               y.t.data<float>(), g, c.act);
+      CHECK(y.intact());
+      ESM_CHECK_CLOSE(y.t, want, kFastRtol, kFastAtol, c.name);
+      if (threads == 1) first = y.t.clone();
+      else CHECK(identical(first, y.t));  // the same bits on any number of threads
+    }
+  }
+  esm::set_num_threads(saved);
+  // What it supports, and what the dispatcher's Auto leaves to the GEMM.
+  auto geom = [](int64_t cin, int64_t cout, int64_t h, int64_t w) {
+    return geom_of(c2("g", 1, cin, cout, h, w, 3, 3, {1, 1}, {1, 1}));
+  };
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c2("s2", 1, 8, 8, 40, 40, 3, 3, {2, 2}, {1, 1}))));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c2("5x5", 1, 8, 8, 40, 40, 5, 5, {1, 1}, {2, 2}))));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c2("g2", 1, 8, 8, 40, 40, 3, 3, {1, 1}, {1, 1}, 2))));
+  Case dil = c2("dil2", 1, 8, 8, 40, 40, 3, 3, {1, 1}, {2, 2});
+  dil.dil = {2, 2};
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(dil)));
+  CHECK(ops::simd::winograd_worthwhile(geom(16, 16, 192, 624)));
+  CHECK(ops::simd::winograd_worthwhile(geom(136, 64, 24, 78)));
+  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(8, 1, 384, 1248)));  // one output channel
+  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(3, 16, 384, 1248)));  // three input channels
+  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(64, 64, 6, 20)));     // 30 tiles
+  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(256, 256, 12, 39)));  // 120 tiles, 65536 channel pairs
+  // ESM_WINOGRAD / set_winograd / ScopedWinograd switch it off, and the GEMM runs instead.
+  {
+    const Case c = c2("3x3 16->16 40x40", 1, 16, 16, 40, 40, 3, 3, {1, 1}, {1, 1});
+    const Inputs in = make_inputs(c, 5);
+    Tensor y = Tensor::zeros(out_shape(c));
+    run_dispatch(c, in.x, in.w, &in.b, y);
+    CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Winograd);
+    {
+      ops::ScopedWinograd off(false);
+      CHECK_FALSE(ops::winograd_enabled());
+      run_dispatch(c, in.x, in.w, &in.b, y);
+      CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Gemm);
+    }
+    CHECK(ops::winograd_enabled());
+    CHECK(std::string(ops::conv_path_name(ConvPath::Winograd)) == "winograd");
+  }
+}
+
 TEST_CASE("fast paths: results do not depend on the thread count") {
   const int saved = esm::num_threads();
   const std::vector<Case> cases = {
       c2("3x3 32->40", 1, 32, 40, 23, 57, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
+      c2("3x3 24->20 (winograd)", 2, 24, 20, 47, 61, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
       c2("1x1 64->200", 1, 64, 200, 9, 31, 1, 1, {1, 1}, {0, 0}),
       c2("dw 5x5 s2", 1, 16, 16, 23, 57, 5, 5, {2, 2}, {2, 2}, 16),
       ct2("ct 4x4 s2 p1", 1, 24, 16, 9, 21, 4, {2, 2}, {1, 1}),
@@ -463,6 +559,7 @@ TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8
   g3.in[0] = g3.out[0] = 4, g3.k[0] = 3, g3.pad[0] = 1;
   const int64_t big = ops::simd::kMaxPhaseBufferFloats, small = ops::simd::kMaxPhaseBufferFloatsOneThread;
   ops::ScopedPathPolicy force(PathPolicy::ForceFast);
+  ops::ScopedWinograd gemm_path(false);  // the implicit GEMM's chunks are under test
   esm::set_num_threads(1);
   CHECK(ops::simd::phase_buffer_cap(g, big) == small);
   CHECK(ops::simd::phase_buffer_cap(g, 100) == 100);  // a smaller cap stays
@@ -483,6 +580,7 @@ TEST_CASE("fast conv2d: one thread copies its input in 1 MiB chunks, a team in 8
   {
 #pragma omp single
     {
+      ops::ScopedWinograd inner_gemm(false);  // a thread of its own: the override is per thread
       inner_small = ops::simd::phase_buffer_cap(g, big) == small;
       run_dispatch(c, in.x, in.w, &in.b, y3);
     }

@@ -27,6 +27,7 @@
 #include "esm/ops/simd/simd.h"
 #include "esm/ops/simd/gemm.h"
 #include "esm/ops/simd/conv_fast.h"
+#include "esm/ops/simd/winograd.h"
 #include "esm/ops/simd/fused_ir.h"
 #include "esm/ops/simd/cpu_features.h"
 #include "esm/ops/simd/bf16_conv.h"

@@ -21,6 +21,8 @@
 //                    as is, the padded border (zeros in, so act(bias) out) written directly
 //   Gemm             any other conv2d/conv3d (any kernel, stride, padding, dilation, groups)
 //                    except 2-d depthwise: implicit GEMM on a padded, stride-phase-split copy
+//   Winograd         conv2d 3x3, stride 1, dilation 1, groups 1 where winograd_worthwhile
+//                    (Cin, Cout >= 8, enough output tiles): Winograd F(2x2, 3x3) (simd/winograd.h)
 //   Depthwise        conv2d with groups == Cin == Cout: direct SIMD kernel
 //   TransposedPhase  every conv_transpose2d/3d: sub-pixel (stride phase) decomposition into
 //                    stride-1 implicit GEMMs
@@ -83,10 +85,11 @@ enum class ConvPath : uint8_t {
   TransposedPhase,
   Bf16Amx,
   Bf16Avx512,
-  FusedPwDw
+  FusedPwDw,
+  Winograd
 };
 constexpr int kNumConvOps = 4;
-constexpr int kNumConvPaths = 9;
+constexpr int kNumConvPaths = 10;
 enum class Precision : uint8_t { FP32 = 0, BF16 };
 // bf16 only for convs with at least this many input and output channels
 // (the kernels pad Cin to 32 and Cout to 16: smaller convs gain nothing).
@@ -138,6 +141,7 @@ inline const char* conv_path_name(ConvPath p) {
     case ConvPath::Bf16Amx: return "bf16-amx";
     case ConvPath::Bf16Avx512: return "bf16-avx512";
     case ConvPath::FusedPwDw: return "fused-pw-dw";
+    case ConvPath::Winograd: return "winograd";
   }
   return "?";
 }
@@ -163,6 +167,7 @@ struct DispatchState {
   std::atomic<int> policy{-1};  // -1: not yet read from the environment
   std::atomic<int> precision{-1};  // -1: not yet read from the environment
   std::atomic<int> fusion{-1};     // -1: not yet read from the environment
+  std::atomic<int> winograd{-1};   // -1: not yet read from the environment
   std::atomic<uint64_t> counts[kNumConvOps][kNumConvPaths];
   std::atomic<ConvTraceFn> trace{nullptr};
   std::atomic<void*> trace_user{nullptr};
@@ -198,6 +203,12 @@ inline bool env_switch(const char* name, bool default_on) {
   return default_on;
 }
 inline int fusion_from_env() { return env_switch("ESM_FUSION", true) ? 1 : 0; }
+inline int& thread_winograd_override() {  // -1: none
+  thread_local int f = -1;
+  return f;
+}
+// ESM_WINOGRAD=0 (or off, no) turns the Winograd path off; anything else or unset: on.
+inline int winograd_from_env() { return env_switch("ESM_WINOGRAD", true) ? 1 : 0; }
 inline int& thread_bf16_kernel_override() {  // -1: none (best available)
   thread_local int k = -1;
   return k;
@@ -288,6 +299,20 @@ class ScopedFusion : detail::ScopedThreadSetting {
   explicit ScopedFusion(bool on) : ScopedThreadSetting(detail::thread_fusion_override(), on ? 1 : 0) {}
 };
 
+// The Winograd path (simd/winograd.h): on by default; off runs its convs on
+// the implicit GEMM (Gemm) instead (results then differ by float32 rounding
+// only; for comparisons and for tests that reach the GEMM on large 3x3 convs).
+inline void set_winograd(bool on) { detail::dispatch_state().winograd.store(on ? 1 : 0); }
+inline bool winograd_enabled() {
+  const int o = detail::thread_winograd_override();
+  if (o >= 0) return o != 0;
+  return detail::process_setting(detail::dispatch_state().winograd, detail::winograd_from_env) != 0;
+}
+class ScopedWinograd : detail::ScopedThreadSetting {
+ public:
+  explicit ScopedWinograd(bool on) : ScopedThreadSetting(detail::thread_winograd_override(), on ? 1 : 0) {}
+};
+
 // Overrides the precision on the calling thread for the lifetime of the object (nests).
 class ScopedPrecision : detail::ScopedThreadSetting {
  public:
@@ -305,17 +330,18 @@ class ScopedBf16Kernel : detail::ScopedThreadSetting {
   explicit ScopedBf16Kernel(simd::Bf16Kernel k) : ScopedThreadSetting(detail::thread_bf16_kernel_override(), int(k)) {}
 };
 
-// The calling thread's overrides (policy, precision, fusion, bf16 kernel),
+// The calling thread's overrides (policy, precision, fusion, Winograd, bf16 kernel),
 // captured to be applied in another thread that works for it (the model's
 // left/right feature branches, model/esmstereo.h): that thread's convs then
 // run as the caller's would.
 struct ThreadSettings {
-  int policy = -1, precision = -1, fusion = -1, bf16_kernel = -1;
+  int policy = -1, precision = -1, fusion = -1, winograd = -1, bf16_kernel = -1;
   static ThreadSettings current() {
     ThreadSettings t;
     t.policy = detail::thread_policy_override();
     t.precision = detail::thread_precision_override();
     t.fusion = detail::thread_fusion_override();
+    t.winograd = detail::thread_winograd_override();
     t.bf16_kernel = detail::thread_bf16_kernel_override();
     return t;
   }
@@ -327,10 +353,11 @@ class ScopedThreadSettings {
       : policy_(detail::thread_policy_override(), t.policy),
         precision_(detail::thread_precision_override(), t.precision),
         fusion_(detail::thread_fusion_override(), t.fusion),
+        winograd_(detail::thread_winograd_override(), t.winograd),
         bf16_kernel_(detail::thread_bf16_kernel_override(), t.bf16_kernel) {}
 
  private:
-  detail::ScopedThreadSetting policy_, precision_, fusion_, bf16_kernel_;
+  detail::ScopedThreadSetting policy_, precision_, fusion_, winograd_, bf16_kernel_;
 };
 
 // Whether a forward conv with this (validated) geometry runs in bf16 when the
@@ -363,7 +390,10 @@ inline ConvPath fast_conv_path(ConvOp op, const detail::ConvGeom& g) {
   bool pointwise = true;
   for (int d = 0; d < 3; ++d)
     if (g.k[d] != 1 || g.stride[d] != 1) pointwise = false;
-  return pointwise ? ConvPath::Pointwise : ConvPath::Gemm;
+  if (pointwise) return ConvPath::Pointwise;
+  if (op == ConvOp::Conv2d && simd::winograd_supported(g) && simd::winograd_worthwhile(g) &&
+      winograd_enabled()) return ConvPath::Winograd;
+  return ConvPath::Gemm;
 }
 
 // The path a call with these parameters takes under `policy`.
@@ -393,6 +423,7 @@ inline void run_fast_conv(ConvPath path, const float* x, const float* w, const f
     case ConvPath::Pointwise: simd::conv_pointwise(x, w, b, y, g, act); break;
     case ConvPath::Gemm: simd::conv_forward_gemm(x, w, b, y, g, act); break;
     case ConvPath::Depthwise: simd::conv_depthwise2d(x, w, b, y, g, act); break;
+    case ConvPath::Winograd: simd::conv_winograd(x, w, b, y, g, act); break;
     case ConvPath::TransposedPhase: simd::conv_transpose_phase(x, w, b, y, g, act); break;
     default: ESM_CHECK(false);
   }

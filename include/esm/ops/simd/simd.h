@@ -87,6 +87,7 @@ ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { ESM_VX(storeu_ps)(p, v); 
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(ESM_VX(set1_ps)(s)); }
 ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fmadd_ps)(a, b, c)); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(ESM_VX(add_ps)(a, b)); }
+ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return vf(ESM_VX(sub_ps)(a, b)); }
 #undef ESM_VX
 #undef ESM_VX_REG
 #else
@@ -95,6 +96,7 @@ ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(s); }
 ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return xsimd::fma(a, b, c); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return a + b; }
+ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return a - b; }
 #endif
 ESM_ALWAYS_INLINE vf vzero() { return vset(0.0f); }
 ESM_ALWAYS_INLINE vf vmax(const vf& a, const vf& b) { return xsimd::max(a, b); }
@@ -179,6 +181,11 @@ ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) {
   for (int i = 0; i < kW; ++i) r.v[i] = a.v[i] + b.v[i];
   return r;
 }
+ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) {
+  vf r;
+  for (int i = 0; i < kW; ++i) r.v[i] = a.v[i] - b.v[i];
+  return r;
+}
 ESM_ALWAYS_INLINE vf vmax(const vf& a, const vf& b) {
   vf r;
   for (int i = 0; i < kW; ++i) r.v[i] = a.v[i] > b.v[i] ? a.v[i] : b.v[i];
@@ -202,6 +209,25 @@ ESM_SIMD_SCALAR_ACT(v_sigmoid, ::esm::sigmoid)
 ESM_SIMD_SCALAR_ACT(v_silu, ::esm::silu)
 #undef ESM_SIMD_SCALAR_ACT
 #endif
+
+// p[2i] = a[i], p[2i + 1] = b[i] for i < kW (2*kW floats). AVX2: the
+// in-lane unpacks, then the 128-bit halves put in order; elsewhere through
+// a stack copy.
+ESM_ALWAYS_INLINE void vstore_interleaved(float* p, const vf& a, const vf& b) {
+#if defined(ESM_HAVE_XSIMD) && defined(__AVX2__) && !defined(__AVX512F__)
+  const __m256 lo = _mm256_unpacklo_ps(a, b), hi = _mm256_unpackhi_ps(a, b);
+  _mm256_storeu_ps(p, _mm256_permute2f128_ps(lo, hi, 0x20));
+  _mm256_storeu_ps(p + 8, _mm256_permute2f128_ps(lo, hi, 0x31));
+#else
+  alignas(64) float ta[kW], tb[kW];
+  vstore(ta, a);
+  vstore(tb, b);
+  for (int i = 0; i < kW; ++i) {
+    p[2 * i] = ta[i];
+    p[2 * i + 1] = tb[i];
+  }
+#endif
+}
 
 // unroll<N>(f) calls f(std::integral_constant<int, 0>{}) ... f(<N - 1>),
 // unrolled in the source. The GEMM micro-kernel (gemm.h) indexes its
@@ -317,7 +343,7 @@ class Scratch {
 // The calling thread's Scratch for one use (kept between calls: no
 // allocation in steady state). Inside a parallel region each thread gets
 // its own.
-enum class ScratchUse { ConvInput, ConvWeights, TileCopy };
+enum class ScratchUse { ConvInput, ConvWeights, TileCopy, Winograd };
 template <ScratchUse U>
 inline Scratch& thread_scratch() {
   thread_local Scratch s;

@@ -1,0 +1,356 @@
+// esm fast path: 3x3 stride-1 conv2d by Winograd's minimal filtering
+// F(2x2, 3x3) (Lavin & Gray, "Fast Algorithms for Convolutional Neural
+// Networks", 2016).
+//
+// Each 2x2 output tile is computed from the 4x4 input patch d under it:
+//
+//   Y = A^T [ sum_ci (G g G^T)[co, ci] (.) (B^T d[ci] B) ] A
+//
+//   B^T = | 1  0 -1  0 |   G = | 1    0    0   |   A^T = | 1  1  1  0 |
+//         | 0  1  1  0 |       | 1/2  1/2  1/2 |         | 0  1 -1 -1 |
+//         | 0 -1  1  0 |       | 1/2 -1/2  1/2 |
+//         | 0  1  0 -1 |       | 0    0    1   |
+//
+// (.) is the element-wise product of 4x4 matrices, so the reduction over
+// input channels is 16 independent matrix products, one per position xi of
+// the 4x4 transform domain: M[xi] (Cout x tiles) = U[xi] (Cout x Cin) *
+// V[xi] (Cin x tiles). That is 16 multiply-adds per tile and channel pair
+// instead of 36 (2.25x fewer), paid for with the input transform (32 adds
+// per tile and input channel) and the output transform (24 adds per tile
+// and output channel), which is why it pays only where Cin and Cout are
+// small next to those: see winograd_worthwhile.
+//
+// Layout and loops (per image; tasks = bands of tile rows, OpenMP dynamic):
+//   - the input rows a tile row needs are copied, zero-padded and split
+//     into even and odd columns (fill_phase_rows, conv_fast.h), two padded
+//     rows (a "row pair") at a time into one of two alternating slots, so
+//     that tile column tx reads its patch columns 2tx..2tx+3 as the
+//     contiguous runs E[tx], O[tx], E[tx+1], O[tx+1]: the transforms are
+//     SIMD along tiles, one tile per lane;
+//   - per block of NB tiles of a tile row: the input transform writes V in
+//     the GEMM micro-kernel's packed-B layout (per xi and kNR tiles: Cin
+//     rows of kNR floats), the micro-kernel (gemm.h tile_accumulate) writes
+//     M[xi][co][tile], the output transform adds the bias, applies the
+//     activation and stores the 2x2 tiles (clipped at odd edges).
+// Every output is computed by one task in a fixed order: the bits do not
+// depend on the number of threads.
+//
+// Accuracy: the transforms add up to 9 products' worth of terms with
+// coefficients +-1 and +-1/2 in float32, so results differ from the
+// reference's (double) by a few float32 ulps of the terms' magnitude, as
+// the other fast paths do (tests/test_ops_fast.cpp: same tolerance).
+#pragma once
+#ifndef ESM_INSIDE_ESM_H
+#error "include <esm/esm.h>, not esm/ops/simd/winograd.h directly"
+#endif
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+
+namespace esm {
+namespace ops {
+namespace simd {
+
+// Whether F(2x2, 3x3) computes this conv: 2-d, 3x3 kernel, stride 1,
+// dilation 1, groups 1 (any padding, any channel counts).
+inline bool winograd_supported(const ::esm::ops::detail::ConvGeom& g) {
+  const bool two_d = g.k[0] == 1 && g.in[0] == 1 && g.out[0] == 1;
+  return two_d && g.k[1] == 3 && g.k[2] == 3 && g.stride[1] == 1 && g.stride[2] == 1 && g.dil[1] == 1 &&
+         g.dil[2] == 1 && g.groups == 1;
+}
+
+// Whether the dispatcher's Auto policy runs a supported conv this way: at
+// least 8 input and output channels, at least 256 output tiles, and no more
+// than 64 channel pairs per tile (the weight transform, made per call, then
+// costs little next to the GEMM). Same-process A/B against the implicit GEMM
+// (conv_forward_gemm), 2-core AMD EPYC Zen 3 (AVX2), min of 8, GELU
+// epilogue, pad 1: S's shapes 16->16 .. 136->64 at 24x78 .. 192x624 took
+// 1/1.06 .. 1/1.60 of the time on one thread and 1/1.08 .. 1/1.47 on two;
+// losses: 8->1 at 384x1248 (0.58x), 3->16 (0.68x), 256->256 at 12x39 (0.67x,
+// 120 tiles), 64->64 at 6x20 (0.27x, 30 tiles). See bench/RESULTS.md.
+inline bool winograd_worthwhile(const ::esm::ops::detail::ConvGeom& g) {
+  const int64_t tiles = ceil_div(g.out[1], 2) * ceil_div(g.out[2], 2);
+  return g.cin >= 8 && g.cout >= 8 && tiles >= 256 && g.cin * g.cout <= 64 * tiles;
+}
+
+namespace detail {
+
+// Tiles per micro-kernel column block of the GEMM: the V and M blocks of
+// one tile block ((Cin + Cout) x 16 x NB floats) stay within ~128 KiB.
+inline int64_t winograd_block_tiles(int64_t cin, int64_t coutp) {
+  const int64_t nb = (int64_t(32) << 10) / (16 * (cin + coutp));
+  return std::max<int64_t>(1, nb / kNR) * kNR;
+}
+
+struct WinogradPlan {
+  int64_t cin = 0, cout = 0, coutp = 0;  // coutp: cout rounded up to kMR
+  int64_t H = 0, W = 0, OH = 0, OW = 0, ph = 0, pw = 0;
+  int64_t TY = 0, TX = 0, TXr = 0;  // tile rows, tile columns, TX rounded up to kNR
+  int64_t NB = 0;                   // tiles per block (multiple of kNR)
+  int64_t L2 = 0;                   // floats per phase row of the input copy
+  int64_t ustride = 0;              // floats of packed U per xi
+  PhaseBuffer pair;                 // one row pair of all channels (org set per fill)
+  int64_t slot_floats = 0, v_floats = 0, m_floats = 0;
+};
+
+inline WinogradPlan winograd_plan(const ::esm::ops::detail::ConvGeom& g) {
+  WinogradPlan p;
+  p.cin = g.cin;
+  p.cout = g.cout;
+  p.coutp = ceil_div(g.cout, kMR) * kMR;
+  p.H = g.in[1];
+  p.W = g.in[2];
+  p.OH = g.out[1];
+  p.OW = g.out[2];
+  p.ph = g.pad[1];
+  p.pw = g.pad[2];
+  p.TY = ceil_div(p.OH, 2);
+  p.TX = ceil_div(p.OW, 2);
+  p.TXr = ceil_div(p.TX, kNR) * kNR;
+  p.NB = std::min(winograd_block_tiles(p.cin, p.coutp), p.TXr);
+  // Patch columns of tile tx: E[tx], O[tx], E[tx+1], O[tx+1], read kW
+  // lanes at a time for every tx < TXr: TXr + 1 floats per phase row.
+  p.L2 = p.TXr + 1;
+  p.ustride = packed_weights_size(p.cout, p.cin);
+  PhaseBuffer& b = p.pair;
+  b.in[0] = 1;
+  b.in[1] = p.H;
+  b.in[2] = p.W;
+  b.padl[1] = p.ph;
+  b.padl[2] = p.pw;
+  b.s[2] = 2;
+  b.Lc[1] = 2;
+  b.Lc[2] = p.L2;
+  p.slot_floats = p.cin * b.plane();
+  p.v_floats = 16 * p.cin * p.NB;
+  p.m_floats = 16 * p.coutp * p.NB;
+  return p;
+}
+
+// Floats of U for winograd_pack_weights: the packed matrices, then room
+// for the unpacked transform it packs from.
+inline int64_t winograd_weight_floats(const WinogradPlan& p) { return 16 * p.ustride + 16 * p.cout * p.cin; }
+
+// U[xi] = (G g G^T)[xi] for every (co, ci), packed as the micro-kernel's
+// A panels (pack_panel), one packed matrix per xi, ustride floats apart.
+inline void winograd_pack_weights(const float* w, const WinogradPlan& p, float* U) {
+  // t[xi][co][ci] first (after the packed matrices: see
+  // winograd_weight_floats), then packed. Gg = G g: [4][3]; (Gg) G^T: [4][4].
+  float* t = U + 16 * p.ustride;
+  for (int64_t co = 0; co < p.cout; ++co)
+    for (int64_t ci = 0; ci < p.cin; ++ci) {
+      const float* k = w + (co * p.cin + ci) * 9;
+      float gg[4][3];
+      for (int j = 0; j < 3; ++j) {
+        const float k0 = k[0 * 3 + j], k1 = k[1 * 3 + j], k2 = k[2 * 3 + j];
+        gg[0][j] = k0;
+        gg[1][j] = 0.5f * (k0 + k1 + k2);
+        gg[2][j] = 0.5f * (k0 - k1 + k2);
+        gg[3][j] = k2;
+      }
+      for (int i = 0; i < 4; ++i) {
+        const float a0 = gg[i][0], a1 = gg[i][1], a2 = gg[i][2];
+        const float u[4] = {a0, 0.5f * (a0 + a1 + a2), 0.5f * (a0 - a1 + a2), a2};
+        for (int j = 0; j < 4; ++j) t[((i * 4 + j) * p.cout + co) * p.cin + ci] = u[j];
+      }
+    }
+  const int64_t panels = ceil_div(p.cout, kMR);
+  for (int xi = 0; xi < 16; ++xi) {
+    const float* tx = t + int64_t(xi) * p.cout * p.cin;
+    for (int64_t pn = 0; pn < panels; ++pn)
+      pack_panel(U + xi * p.ustride, p.cout, p.cin, pn, [&](int64_t m, int64_t k) { return tx[m * p.cin + k]; });
+  }
+}
+
+// Input transform of tiles [tx0, tx0 + nbt) of one tile row: rows r0..r3
+// of each channel's even (E) and odd (O) phase rows come from the two row
+// pair slots (lo: padded rows 2ty, 2ty+1; hi: 2ty+2, 2ty+3). V: per xi,
+// per kNR tiles, Cin rows of kNR floats.
+inline void winograd_input_transform(const WinogradPlan& p, const float* lo, const float* hi, int64_t tx0,
+                                     int64_t nbt, float* V) {
+  const int64_t plane = p.pair.plane(), L2 = p.L2, prow = 2 * L2;  // prow: a phase's two rows
+  const int64_t ngroups = nbt / kNR;
+  const int64_t xstride = ngroups * p.cin * kNR;  // floats between xi blocks of V
+  for (int64_t ci = 0; ci < p.cin; ++ci) {
+    const float* rowp[4] = {lo + ci * plane, lo + ci * plane + L2, hi + ci * plane, hi + ci * plane + L2};
+    for (int64_t j = 0; j < nbt; j += kW) {
+      const int64_t tx = tx0 + j;
+      // d[r][c]: patch row r, column c (E[tx], O[tx], E[tx+1], O[tx+1]).
+      vf t[4][4];
+      for (int r = 0; r < 4; ++r) {
+        const float* e = rowp[r] + tx;
+        const float* o = e + prow;
+        const vf d0 = vload(e), d1 = vload(o), d2 = vload(e + 1), d3 = vload(o + 1);
+        // row r of d B (columns combined): B's columns are B^T's rows.
+        t[r][0] = vsub(d0, d2);
+        t[r][1] = vadd(d1, d2);
+        t[r][2] = vsub(d2, d1);
+        t[r][3] = vsub(d1, d3);
+      }
+      float* vb = V + (j / kNR) * p.cin * kNR + ci * kNR + j % kNR;
+      for (int c = 0; c < 4; ++c) {
+        // B^T (d B): combine rows.
+        vstore(vb + (0 * 4 + c) * xstride, vsub(t[0][c], t[2][c]));
+        vstore(vb + (1 * 4 + c) * xstride, vadd(t[1][c], t[2][c]));
+        vstore(vb + (2 * 4 + c) * xstride, vsub(t[2][c], t[1][c]));
+        vstore(vb + (3 * 4 + c) * xstride, vsub(t[1][c], t[3][c]));
+      }
+    }
+  }
+}
+
+// M[xi][co][j] = sum_ci U[xi][co][ci] V[xi][ci][j] for the block's tiles.
+inline void winograd_gemm(const WinogradPlan& p, const float* U, const float* V, int64_t nbt, float* M) {
+  const int64_t ngroups = nbt / kNR, panels = p.coutp / kMR;
+  const int64_t xstride = ngroups * p.cin * kNR;
+  for (int xi = 0; xi < 16; ++xi) {
+    const float* Ux = U + xi * p.ustride;
+    float* Mx = M + int64_t(xi) * p.coutp * p.NB;
+    for (int64_t q = 0; q < ngroups; ++q) {
+      const float* Vq = V + xi * xstride + q * p.cin * kNR;
+      for (int64_t pn = 0; pn < panels; ++pn) {
+        vf c[kMR][kNV];
+        tile_accumulate<kMR>(p.cin, Ux + pn * p.cin * kMR, Vq, nullptr, c);
+        float* m = Mx + pn * kMR * p.NB + q * kNR;
+        unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA {
+          unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { vstore(m + r * p.NB + v * kW, c[r][v]); });
+        });
+      }
+    }
+  }
+}
+
+// Output transform of one block: y rows 2ty, 2ty+1, tile columns
+// [tx0, tx0 + nbt) clipped to the output.
+struct WinogradOutput {
+  const WinogradPlan& p;
+  const float* M;
+  const float* bias;
+  float* y;  // image n's output [Cout, OH, OW]
+  int64_t ty, tx0, nbt;
+
+  template <Activation A>
+  void operator()() const {
+    const int64_t oy = 2 * ty;
+    const bool two_rows = oy + 1 < p.OH;
+    const int64_t mstride = p.coutp * p.NB;  // floats between xi blocks of M
+    for (int64_t co = 0; co < p.cout; ++co) {
+      const vf b = vset(bias ? bias[co] : 0.0f);
+      float* y0 = y + (co * p.OH + oy) * p.OW;
+      float* y1 = y0 + p.OW;
+      for (int64_t j = 0; j < nbt; j += kW) {
+        const int64_t tx = tx0 + j;
+        if (tx >= p.TX) break;
+        const float* m = M + co * p.NB + j;
+        vf s[2][4];
+        for (int c = 0; c < 4; ++c) {
+          const vf m0 = vload(m + (0 * 4 + c) * mstride), m1 = vload(m + (1 * 4 + c) * mstride);
+          const vf m2 = vload(m + (2 * 4 + c) * mstride), m3 = vload(m + (3 * 4 + c) * mstride);
+          s[0][c] = vadd(vadd(m0, m1), m2);
+          s[1][c] = vsub(vsub(m1, m2), m3);
+        }
+        vf o[2][2];
+        for (int i = 0; i < 2; ++i) {
+          o[i][0] = act_v<A>(vadd(vadd(vadd(s[i][0], s[i][1]), s[i][2]), b));
+          o[i][1] = act_v<A>(vadd(vsub(vsub(s[i][1], s[i][2]), s[i][3]), b));
+        }
+        const int64_t ox = 2 * tx;
+        if (ox + 2 * kW <= p.OW) {
+          vstore_interleaved(y0 + ox, o[0][0], o[0][1]);
+          if (two_rows) vstore_interleaved(y1 + ox, o[1][0], o[1][1]);
+        } else {
+          alignas(64) float t[2][2 * kW];
+          vstore_interleaved(t[0], o[0][0], o[0][1]);
+          vstore_interleaved(t[1], o[1][0], o[1][1]);
+          const int64_t n = std::min<int64_t>(2 * kW, p.OW - ox);
+          std::memcpy(y0 + ox, t[0], sizeof(float) * static_cast<std::size_t>(n));
+          if (two_rows) std::memcpy(y1 + ox, t[1], sizeof(float) * static_cast<std::size_t>(n));
+        }
+      }
+    }
+  }
+};
+
+inline Scratch& winograd_scratch() { return thread_scratch<ScratchUse::Winograd>(); }
+// Floats of a thread's scratch for winograd_band: two row pair slots, V, M.
+inline int64_t winograd_scratch_floats(const WinogradPlan& p) {
+  return 2 * p.slot_floats + p.v_floats + p.m_floats + 64;
+}
+
+// Tile rows [ty0, ty1) of image n, on the calling thread.
+inline void winograd_band(const float* x, const float* U, const float* bias, float* y, const WinogradPlan& p,
+                          Activation act, int64_t ty0, int64_t ty1) {
+  float* base = winograd_scratch().get(static_cast<std::size_t>(winograd_scratch_floats(p)));
+  float* slot[2] = {base, base + p.slot_floats};
+  float* V = slot[1] + p.slot_floats;
+  float* M = V + p.v_floats;
+  PhaseBuffer b = p.pair;
+  const int64_t rows = p.cin * b.rows_per_channel();  // fill_phase_rows numbering: all channels' rows
+  auto fill = [&](int64_t pair_index, float* dst) {
+    b.org[1] = 2 * pair_index;  // padded rows 2*pair_index, 2*pair_index + 1
+    fill_phase_rows(x, b, dst, 0, rows);
+  };
+  fill(ty0, slot[ty0 & 1]);
+  for (int64_t ty = ty0; ty < ty1; ++ty) {
+    fill(ty + 1, slot[(ty + 1) & 1]);
+    const float* lo = slot[ty & 1];
+    const float* hi = slot[(ty + 1) & 1];
+    for (int64_t tx0 = 0; tx0 < p.TX; tx0 += p.NB) {
+      const int64_t nbt = std::min(p.NB, p.TXr - tx0);
+      winograd_input_transform(p, lo, hi, tx0, nbt, V);
+      winograd_gemm(p, U, V, nbt, M);
+      with_activation(act, WinogradOutput{p, M, bias, y, ty, tx0, nbt});
+    }
+  }
+}
+
+}  // namespace detail
+
+// y = act(conv2d(x, w) + bias) for a geometry winograd_supported accepts.
+// x: [N, Cin, H, W], w: [Cout, Cin, 3, 3], bias: [Cout] or null,
+// y: [N, Cout, OH, OW] (OH = H + 2*pad_h - 2, OW = W + 2*pad_w - 2).
+inline void conv_winograd(const float* x, const float* w, const float* bias, float* y,
+                          const ::esm::ops::detail::ConvGeom& g, Activation act) {
+  ESM_CHECK(winograd_supported(g));
+  const detail::WinogradPlan p = detail::winograd_plan(g);
+  float* U = ::esm::ops::simd::detail::scratch_weights().get(static_cast<std::size_t>(detail::winograd_weight_floats(p)));
+  detail::winograd_pack_weights(w, p, U);
+  const int64_t in_img = p.cin * p.H * p.W, out_img = p.cout * p.OH * p.OW;
+  // Bands of tile rows: about four per thread, so that the dynamic
+  // schedule evens out; each band copies one row pair more than it uses.
+  const int nt = ::esm::ops::simd::detail::on_one_thread() ? 1 : num_threads();
+  const int64_t band = nt == 1 ? p.TY : std::max<int64_t>(2, ceil_div(p.TY, 4 * int64_t(nt)));
+  const int64_t nbands = ceil_div(p.TY, band), tasks = g.n * nbands;
+  if (nt == 1) {
+    for (int64_t t = 0; t < tasks; ++t) {
+      const int64_t n = t / nbands, ty0 = (t % nbands) * band;
+      detail::winograd_band(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
+    }
+    return;
+  }
+  RegionError err;  // a throw (out of memory) must not leave the region
+#if defined(_OPENMP)
+#pragma omp parallel num_threads(nt)
+#endif
+  {
+    // Every thread sizes its scratch first, whichever tasks the dynamic
+    // schedule then gives it (none, maybe), so that a repeated call
+    // allocates on no thread.
+    err.run([&] { detail::winograd_scratch().get(static_cast<std::size_t>(detail::winograd_scratch_floats(p))); });
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
+#endif
+    for (int64_t t = 0; t < tasks; ++t) {
+      err.run([&] {
+        const int64_t n = t / nbands, ty0 = (t % nbands) * band;
+        detail::winograd_band(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
+      });
+    }
+  }
+  err.rethrow();
+}
+
+}  // namespace simd
+}  // namespace ops
+}  // namespace esm
