@@ -502,7 +502,8 @@ TEST_CASE("fast conv2d: Winograd F(2x2, 3x3) matches the reference") {
   CHECK_FALSE(ops::simd::winograd_worthwhile(geom(8, 1, 384, 1248)));  // one output channel
   CHECK_FALSE(ops::simd::winograd_worthwhile(geom(3, 16, 384, 1248)));  // three input channels
   CHECK_FALSE(ops::simd::winograd_worthwhile(geom(64, 64, 6, 20)));     // 30 tiles
-  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(256, 256, 12, 39)));  // 120 tiles, 65536 channel pairs
+  CHECK_FALSE(ops::simd::winograd_worthwhile(geom(256, 256, 12, 39)));  // 120 tiles
+  CHECK(ops::simd::winograd_worthwhile(geom(240, 240, 24, 78)));        // 468 tiles
   // ESM_WINOGRAD / set_winograd / ScopedWinograd switch it off, and the GEMM runs instead.
   {
     const Case c = c2("3x3 16->16 40x40", 1, 16, 16, 40, 40, 3, 3, {1, 1}, {1, 1});

@@ -61,17 +61,18 @@ inline bool winograd_supported(const ::esm::ops::detail::ConvGeom& g) {
 }
 
 // Whether the dispatcher's Auto policy runs a supported conv this way: at
-// least 8 input and output channels, at least 256 output tiles, and no more
-// than 64 channel pairs per tile (the weight transform, made per call, then
-// costs little next to the GEMM). Same-process A/B against the implicit GEMM
-// (conv_forward_gemm), 2-core AMD EPYC Zen 3 (AVX2), min of 8, GELU
-// epilogue, pad 1: S's shapes 16->16 .. 136->64 at 24x78 .. 192x624 took
-// 1/1.06 .. 1/1.60 of the time on one thread and 1/1.08 .. 1/1.47 on two;
-// losses: 8->1 at 384x1248 (0.58x), 3->16 (0.68x), 256->256 at 12x39 (0.67x,
-// 120 tiles), 64->64 at 6x20 (0.27x, 30 tiles). See bench/RESULTS.md.
+// least 8 input and output channels and at least 256 output tiles (below,
+// the weight transform, made per call, and the short tile rows cost more
+// than the GEMM saves). Same-process A/B against the implicit GEMM
+// (conv_forward_gemm), 2-core AMD EPYC Zen 3 (AVX2), min of 4-8, GELU
+// epilogue, pad 1: S's and M's shapes, 16->16 .. 320->320 at 24x78 ..
+// 192x624 (468 .. 29952 tiles), took 1/1.06 .. 1/1.96 of the time on one
+// thread and 1/1.08 .. 1/1.97 on two; losses: 8->1 at 384x1248 (0.58x),
+// 3->16 (0.68x), 256->256 at 12x39 (0.70x on two threads, 120 tiles),
+// 64->64 at 6x20 (0.27x, 30 tiles). See bench/RESULTS.md.
 inline bool winograd_worthwhile(const ::esm::ops::detail::ConvGeom& g) {
   const int64_t tiles = ceil_div(g.out[1], 2) * ceil_div(g.out[2], 2);
-  return g.cin >= 8 && g.cout >= 8 && tiles >= 256 && g.cin * g.cout <= 64 * tiles;
+  return g.cin >= 8 && g.cout >= 8 && tiles >= 256;
 }
 
 namespace detail {
