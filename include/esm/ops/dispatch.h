@@ -243,6 +243,13 @@ inline int process_setting(std::atomic<int>& st, FromEnv from_env) {
   return v;
 }
 
+// An on/off switch: the thread's override (-1: none), else the process-wide
+// setting `st` (first read from the environment by `from_env`).
+inline bool switch_on(int thread_override, std::atomic<int>& st, int (*from_env)()) {
+  if (thread_override >= 0) return thread_override != 0;
+  return process_setting(st, from_env) != 0;
+}
+
 // Overrides a thread_local setting (`slot`, -1 = none) for the lifetime of the
 // object; nests.
 class ScopedThreadSetting {
@@ -290,9 +297,7 @@ inline Precision precision() {
 // the separate per-conv paths (same results bit for bit; for comparisons).
 inline void set_fusion(bool on) { detail::dispatch_state().fusion.store(on ? 1 : 0); }
 inline bool fusion_enabled() {
-  const int o = detail::thread_fusion_override();
-  if (o >= 0) return o != 0;
-  return detail::process_setting(detail::dispatch_state().fusion, detail::fusion_from_env) != 0;
+  return detail::switch_on(detail::thread_fusion_override(), detail::dispatch_state().fusion, detail::fusion_from_env);
 }
 class ScopedFusion : detail::ScopedThreadSetting {
  public:
@@ -304,9 +309,8 @@ class ScopedFusion : detail::ScopedThreadSetting {
 // only; for comparisons and for tests that reach the GEMM on large 3x3 convs).
 inline void set_winograd(bool on) { detail::dispatch_state().winograd.store(on ? 1 : 0); }
 inline bool winograd_enabled() {
-  const int o = detail::thread_winograd_override();
-  if (o >= 0) return o != 0;
-  return detail::process_setting(detail::dispatch_state().winograd, detail::winograd_from_env) != 0;
+  return detail::switch_on(detail::thread_winograd_override(), detail::dispatch_state().winograd,
+                           detail::winograd_from_env);
 }
 class ScopedWinograd : detail::ScopedThreadSetting {
  public:
