@@ -279,31 +279,38 @@ TEST_CASE("memory: a team's per-thread conv chunks run allocation-free after the
 // The Winograd path: every thread of a team of two sizes its scratch before
 // taking tasks, so that later calls allocate on no thread.
 TEST_CASE("memory: the Winograd conv runs allocation-free after the first call") {
-  const esm::Tensor x = pattern_tensor({1, 16, 90, 100}, 31);
-  const esm::Tensor w = pattern_tensor({24, 16, 3, 3}, 32), b = pattern_tensor({24}, 33);
-  esm::ops::detail::ConvGeom g;
-  g.n = 1, g.cin = 16, g.cout = 24;
-  g.in[1] = 90, g.in[2] = 100, g.out[1] = 90, g.out[2] = 100;
-  g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
-  esm::Tensor y = esm::Tensor::zeros({1, 24, 90, 100});
-  long first = -1, later = -1;
-  esm::Tensor again;
-  std::thread t([&] {  // a fresh thread, with a fresh team of two
-    esm::set_num_threads(2);
-    auto run = [&] {
-      esm::ops::simd::conv_winograd(x.data<float>(), w.data<float>(), b.data<float>(), y.data<float>(), g,
-                                    esm::Activation::GELU);
-    };
-    first = allocations_of(run);
-    again = y.clone();
-    later = allocations_of([&] {
-      for (int i = 0; i < 4; ++i) run();
+  for (const bool three_d : {false, true}) {
+    CAPTURE(three_d);
+    // 2-d: x [1, 16, 90, 100], w [24, 16, 3, 3]; 3-d: x [1, 16, 5, 40, 50], w [24, 16, 3, 3, 3]
+    const int64_t D = three_d ? 5 : 1, H = three_d ? 40 : 90, W = three_d ? 50 : 100;
+    const esm::Tensor x = three_d ? pattern_tensor({1, 16, D, H, W}, 31) : pattern_tensor({1, 16, H, W}, 31);
+    const esm::Tensor w = three_d ? pattern_tensor({24, 16, 3, 3, 3}, 32) : pattern_tensor({24, 16, 3, 3}, 32);
+    const esm::Tensor b = pattern_tensor({24}, 33);
+    esm::ops::detail::ConvGeom g;
+    g.n = 1, g.cin = 16, g.cout = 24;
+    g.in[0] = g.out[0] = D, g.in[1] = g.out[1] = H, g.in[2] = g.out[2] = W;
+    g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
+    if (three_d) g.k[0] = 3, g.pad[0] = 1;
+    esm::Tensor y = three_d ? esm::Tensor::zeros({1, 24, D, H, W}) : esm::Tensor::zeros({1, 24, H, W});
+    long first = -1, later = -1;
+    esm::Tensor again;
+    std::thread t([&] {  // a fresh thread, with a fresh team of two
+      esm::set_num_threads(2);
+      auto run = [&] {
+        esm::ops::simd::conv_winograd(x.data<float>(), w.data<float>(), b.data<float>(), y.data<float>(), g,
+                                      esm::Activation::GELU);
+      };
+      first = allocations_of(run);
+      again = y.clone();
+      later = allocations_of([&] {
+        for (int i = 0; i < 4; ++i) run();
+      });
     });
-  });
-  t.join();
-  CHECK(first > 0);  // the fresh thread sizes its storage on the first call
-  CHECK(later == 0);
-  CHECK(bit_identical(y, again));
+    t.join();
+    CHECK(first > 0);  // the fresh thread sizes its storage on the first call
+    CHECK(later == 0);
+    CHECK(bit_identical(y, again));
+  }
 }
 
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {

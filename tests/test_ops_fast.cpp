@@ -358,10 +358,13 @@ TEST_CASE("fast conv_transpose2d matches the reference") {
 }
 
 TEST_CASE("fast conv3d matches the reference") {
-  const ConvPath G = ConvPath::Gemm, P = ConvPath::Pointwise;
+  const ConvPath G = ConvPath::Gemm, P = ConvPath::Pointwise, WG = ConvPath::Winograd;
   const Activation GE = Activation::GELU, A0 = Activation::None;
   const std::vector<Case> cases = {
       expect(c3("3x3x3 32->8 (group_stem) 6x9x21 gelu", 1, 32, 8, {6, 9, 21}, 3, {1, 1, 1}, {1, 1, 1}, 1, GE, false), G),
+      expect(c3("3x3x3 32->8 6x40x80 gelu (winograd)", 1, 32, 8, {6, 40, 80}, 3, {1, 1, 1}, {1, 1, 1}, 1, GE), WG),
+      expect(no_winograd(c3("3x3x3 32->8 6x40x80 gelu", 1, 32, 8, {6, 40, 80}, 3, {1, 1, 1}, {1, 1, 1}, 1, GE)), G),
+      expect(c3("3x3x3 8->8 N=2 5x33x31 (winograd)", 2, 8, 8, {5, 33, 31}, 3, {1, 1, 1}, {1, 1, 1}, 1, A0), WG),
       expect(c3("3x3x3 8->8 (agg) 12x6x19", 1, 8, 8, {12, 6, 19}, 3, {1, 1, 1}, {1, 1, 1}, 1, GE, false), G),
       expect(c3("3x3x3 1->8 (corr_stem)", 1, 1, 8, {5, 7, 18}, 3, {1, 1, 1}, {1, 1, 1}, 1, GE, false), G),
       expect(c3("3x3x3 s2 8->12 7x10x19", 1, 8, 12, {7, 10, 19}, 3, {2, 2, 2}, {1, 1, 1}, 1, GE, false), G),
@@ -450,8 +453,8 @@ TEST_CASE("fast conv: chunked phase buffer (bounded scratch) gives the same resu
 // that are not multiples of the micro-kernel's rows, no bias, every
 // activation; the output poisoned and guarded (every element written,
 // nothing past it).
-TEST_CASE("fast conv2d: Winograd F(2x2, 3x3) matches the reference") {
-  const std::vector<Case> cases = {
+TEST_CASE("fast conv2d/conv3d: Winograd F(2x2, 3x3) matches the reference") {
+  std::vector<Case> cases = {
       c2("1x1 out", 1, 3, 5, 1, 1, 3, 3, {1, 1}, {1, 1}),
       c2("3x3 in p0", 1, 4, 4, 3, 3, 3, 3, {1, 1}, {0, 0}),
       c2("odd 5->7", 1, 5, 7, 13, 11, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
@@ -461,7 +464,19 @@ TEST_CASE("fast conv2d: Winograd F(2x2, 3x3) matches the reference") {
       c2("wide 1x131", 1, 12, 17, 1, 131, 3, 3, {1, 1}, {1, 1}, 1, Activation::Sigmoid),
       c2("many tiles 40->16", 1, 40, 16, 37, 203, 3, 3, {1, 1}, {1, 1}, 1, Activation::GELU),
       c2("136->64 (block of one kNR)", 1, 136, 64, 12, 20, 3, 3, {1, 1}, {1, 1}, 1, Activation::None),
+      // conv3d: 3x3 over (H, W), the depth taps direct (ring of KD slices)
+      c3("3d 32->8 (group_stem) p1", 1, 32, 8, {6, 9, 21}, 3, {1, 1, 1}, {1, 1, 1}, 1, Activation::GELU),
+      c3("3d N=2 5->7 pad d0", 2, 5, 7, {5, 8, 11}, 3, {1, 1, 1}, {0, 1, 1}, 1, Activation::SiLU),
+      c3("3d pad (2,1,0)", 1, 8, 9, {4, 7, 30}, 3, {1, 1, 1}, {2, 1, 0}, 1, Activation::ReLU, false),
+      c3("3d D=1 pad d1", 1, 6, 10, {1, 10, 10}, 3, {1, 1, 1}, {1, 1, 1}, 1, Activation::GELU),
+      c3("3d D=3 pad d0 (one output slice)", 1, 4, 4, {3, 6, 6}, 3, {1, 1, 1}, {0, 1, 1}),
+      c3("3d one output channel", 1, 16, 1, {7, 5, 13}, 3, {1, 1, 1}, {1, 1, 1}, 1, Activation::GELU),
+      c3("3d many tiles 24->24 (several blocks)", 1, 24, 24, {5, 12, 130}, 3, {1, 1, 1}, {1, 1, 1}, 1,
+         Activation::GELU),
   };
+  Case k133 = c3("3d kernel 1x3x3", 2, 8, 12, {4, 9, 17}, 3, {1, 1, 1}, {0, 1, 1}, 1, Activation::GELU);
+  k133.k = {1, 3, 3};
+  cases.push_back(k133);
   const int saved = esm::num_threads();
   for (const Case& c : cases) {
     CAPTURE(c.name);
@@ -497,6 +512,13 @@ TEST_CASE("fast conv2d: Winograd F(2x2, 3x3) matches the reference") {
   Case dil = c2("dil2", 1, 8, 8, 40, 40, 3, 3, {1, 1}, {2, 2});
   dil.dil = {2, 2};
   CHECK_FALSE(ops::simd::winograd_supported(geom_of(dil)));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c3("3d s(1,2,2)", 1, 8, 8, {4, 9, 9}, 3, {1, 2, 2}, {1, 1, 1}))));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c3("3d s(2,1,1)", 1, 8, 8, {4, 9, 9}, 3, {2, 1, 1}, {1, 1, 1}))));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c3("3d 5x5x5", 1, 8, 8, {6, 9, 9}, 5, {1, 1, 1}, {2, 2, 2}))));
+  CHECK_FALSE(
+      ops::simd::winograd_supported(geom_of(c3("3d dil d2", 1, 8, 8, {6, 9, 9}, 3, {1, 1, 1}, {2, 1, 1}, 1,
+                                               Activation::None, true, {2, 1, 1}))));
+  CHECK_FALSE(ops::simd::winograd_supported(geom_of(c3("3d g2", 1, 8, 8, {4, 9, 9}, 3, {1, 1, 1}, {1, 1, 1}, 2))));
   CHECK(ops::simd::winograd_worthwhile(geom(16, 16, 192, 624)));
   CHECK(ops::simd::winograd_worthwhile(geom(136, 64, 24, 78)));
   CHECK_FALSE(ops::simd::winograd_worthwhile(geom(8, 1, 384, 1248)));  // one output channel

@@ -21,8 +21,9 @@
 //                    as is, the padded border (zeros in, so act(bias) out) written directly
 //   Gemm             any other conv2d/conv3d (any kernel, stride, padding, dilation, groups)
 //                    except 2-d depthwise: implicit GEMM on a padded, stride-phase-split copy
-//   Winograd         conv2d 3x3, stride 1, dilation 1, groups 1 where winograd_worthwhile
-//                    (Cin, Cout >= 8, enough output tiles): Winograd F(2x2, 3x3) (simd/winograd.h)
+//   Winograd         conv2d 3x3 / conv3d 3x3x3 (or 1x3x3), stride 1, dilation 1, groups 1 where
+//                    winograd_worthwhile (Cin, Cout >= 8, enough output tiles per slice):
+//                    Winograd F(2x2, 3x3) over (H, W), depth taps direct (simd/winograd.h)
 //   Depthwise        conv2d with groups == Cin == Cout: direct SIMD kernel
 //   TransposedPhase  every conv_transpose2d/3d: sub-pixel (stride phase) decomposition into
 //                    stride-1 implicit GEMMs
@@ -395,7 +396,7 @@ inline ConvPath fast_conv_path(ConvOp op, const detail::ConvGeom& g) {
   for (int d = 0; d < 3; ++d)
     if (g.k[d] != 1 || g.stride[d] != 1) pointwise = false;
   if (pointwise) return ConvPath::Pointwise;
-  if (op == ConvOp::Conv2d && simd::winograd_supported(g) && simd::winograd_worthwhile(g) &&
+  if ((op == ConvOp::Conv2d || op == ConvOp::Conv3d) && simd::winograd_supported(g) && simd::winograd_worthwhile(g) &&
       winograd_enabled()) return ConvPath::Winograd;
   return ConvPath::Gemm;
 }

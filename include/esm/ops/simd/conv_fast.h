@@ -102,10 +102,17 @@ inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, in
         d0[l] = s0[2 * l];
         d1[l] = s0[2 * l + 1];
       }
-      for (int64_t l = hi; l < L2; ++l) {
+      // right border: the columns up to W, then zeros (a Winograd row's
+      // padding up to a whole number of micro-kernel tiles is long)
+      int64_t l = hi;
+      for (; l < L2 && 2 * l - pl < W; ++l) {
         const int64_t j = 2 * l - pl;
-        dst[l] = j >= 0 && j < W ? src[j] : 0.0f;
+        dst[l] = j >= 0 ? src[j] : 0.0f;
         dst1[l] = j + 1 >= 0 && j + 1 < W ? src[j + 1] : 0.0f;
+      }
+      if (l < L2) {
+        std::memset(dst + l, 0, sizeof(float) * static_cast<std::size_t>(L2 - l));
+        std::memset(dst1 + l, 0, sizeof(float) * static_cast<std::size_t>(L2 - l));
       }
       continue;
     }

@@ -35,6 +35,18 @@
 // Every output is computed by one task in a fixed order: the bits do not
 // depend on the number of threads.
 //
+// conv3d with a 3x3x3 (or 1x3x3) kernel, stride 1 (ESM's cost-volume stem
+// and aggregation): the transform runs over H and W and the depth taps stay
+// direct, y[od] = sum_kd conv2d(x[od - pd + kd], w[:, :, kd]), so per xi the
+// reduction is over K = KD * Cin rows: M[xi] = U[xi] (Cout x KD*Cin) *
+// V[xi] (KD*Cin x tiles). winograd_band3d walks the input slices of one
+// tile row once, transforming each into slot (id mod KD) of a ring of KD
+// slots that together form V's K rows; as the slots rotate, output slice od
+// uses the weights packed in rotation (od - pd) mod KD (K block s holds tap
+// (s - rotation) mod KD), so no slice is transformed twice and the GEMM
+// stays one register-tiled K loop. Slices outside [0, D) (the zero padding
+// along D) are zero slots.
+//
 // Accuracy: the transforms add up to 9 products' worth of terms with
 // coefficients +-1 and +-1/2 in float32, so results differ from the
 // reference's (double) by a few float32 ulps of the terms' magnitude, as
@@ -52,12 +64,18 @@ namespace esm {
 namespace ops {
 namespace simd {
 
-// Whether F(2x2, 3x3) computes this conv: 2-d, 3x3 kernel, stride 1,
-// dilation 1, groups 1 (any padding, any channel counts).
+// Whether F(2x2, 3x3) computes this conv: a 3x3 kernel over (H, W) with
+// 1 or 3 taps along D (conv2d: depth 1), stride 1, dilation 1, groups 1
+// (any padding, any channel counts).
 inline bool winograd_supported(const ::esm::ops::detail::ConvGeom& g) {
-  const bool two_d = g.k[0] == 1 && g.in[0] == 1 && g.out[0] == 1;
-  return two_d && g.k[1] == 3 && g.k[2] == 3 && g.stride[1] == 1 && g.stride[2] == 1 && g.dil[1] == 1 &&
-         g.dil[2] == 1 && g.groups == 1;
+  const bool depth = g.k[0] == 1 || g.k[0] == 3;
+  return depth && g.stride[0] == 1 && g.dil[0] == 1 && g.k[1] == 3 && g.k[2] == 3 && g.stride[1] == 1 &&
+         g.stride[2] == 1 && g.dil[1] == 1 && g.dil[2] == 1 && g.groups == 1;
+}
+// Whether conv_winograd runs it slice by slice (winograd_band3d) rather
+// than as one 2-d conv (winograd_band).
+inline bool winograd_is_3d(const ::esm::ops::detail::ConvGeom& g) {
+  return g.k[0] != 1 || g.in[0] != 1 || g.out[0] != 1;
 }
 
 // Whether the dispatcher's Auto policy runs a supported conv this way: at
@@ -69,7 +87,10 @@ inline bool winograd_supported(const ::esm::ops::detail::ConvGeom& g) {
 // 192x624 (468 .. 29952 tiles), took 1/1.06 .. 1/1.96 of the time on one
 // thread and 1/1.08 .. 1/1.97 on two; losses: 8->1 at 384x1248 (0.58x),
 // 3->16 (0.68x), 256->256 at 12x39 (0.70x on two threads, 120 tiles),
-// 64->64 at 6x20 (0.27x, 30 tiles). See bench/RESULTS.md.
+// 64->64 at 6x20 (0.27x, 30 tiles). conv3d 3x3x3 (tiles counted per
+// slice), same machine, GELU: ESM's shapes from 8->8 and 32->8 at 24x78 to
+// 8->8 at 48x96x312 took 1/1.14 .. 1/2.2 of the GEMM's time on one and two
+// threads, 12->12 at 6x12x39 (120 tiles) 1/0.83 on two. See bench/RESULTS.md.
 inline bool winograd_worthwhile(const ::esm::ops::detail::ConvGeom& g) {
   const int64_t tiles = ceil_div(g.out[1], 2) * ceil_div(g.out[2], 2);
   return g.cin >= 8 && g.cout >= 8 && tiles >= 256;
@@ -86,12 +107,17 @@ inline int64_t winograd_block_tiles(int64_t cin, int64_t coutp) {
 
 struct WinogradPlan {
   int64_t cin = 0, cout = 0, coutp = 0;  // coutp: cout rounded up to kMR
+  int64_t D = 1, OD = 1, pd = 0, KD = 1;  // depth: input, output slices, front pad, taps
+  int64_t K = 0;                          // KD * cin: the GEMM's reduction length
+  int64_t rot = 1;                        // packed weight rotations (3-d: KD)
+  bool three_d = false;                   // winograd_band3d
   int64_t H = 0, W = 0, OH = 0, OW = 0, ph = 0, pw = 0;
   int64_t TY = 0, TX = 0, TXr = 0;  // tile rows, tile columns, TX rounded up to kNR
   int64_t NB = 0;                   // tiles per block (multiple of kNR)
   int64_t L2 = 0;                   // floats per phase row of the input copy
-  int64_t ustride = 0;              // floats of packed U per xi
+  int64_t ustride = 0;              // floats of packed U per xi and rotation
   PhaseBuffer pair;                 // one row pair of all channels (org set per fill)
+  int64_t nslots = 2;               // row pair slots
   int64_t slot_floats = 0, v_floats = 0, m_floats = 0;
 };
 
@@ -100,6 +126,13 @@ inline WinogradPlan winograd_plan(const ::esm::ops::detail::ConvGeom& g) {
   p.cin = g.cin;
   p.cout = g.cout;
   p.coutp = ceil_div(g.cout, kMR) * kMR;
+  p.D = g.in[0];
+  p.OD = g.out[0];
+  p.pd = g.pad[0];
+  p.KD = g.k[0];
+  p.K = p.KD * p.cin;
+  p.three_d = winograd_is_3d(g);
+  p.rot = p.three_d ? p.KD : 1;
   p.H = g.in[1];
   p.W = g.in[2];
   p.OH = g.out[1];
@@ -109,13 +142,13 @@ inline WinogradPlan winograd_plan(const ::esm::ops::detail::ConvGeom& g) {
   p.TY = ceil_div(p.OH, 2);
   p.TX = ceil_div(p.OW, 2);
   p.TXr = ceil_div(p.TX, kNR) * kNR;
-  p.NB = std::min(winograd_block_tiles(p.cin, p.coutp), p.TXr);
+  p.NB = std::min(winograd_block_tiles(p.K, p.coutp), p.TXr);
   // Patch columns of tile tx: E[tx], O[tx], E[tx+1], O[tx+1], read kW
   // lanes at a time for every tx < TXr: TXr + 1 floats per phase row.
   p.L2 = p.TXr + 1;
-  p.ustride = packed_weights_size(p.cout, p.cin);
+  p.ustride = packed_weights_size(p.cout, p.K);
   PhaseBuffer& b = p.pair;
-  b.in[0] = 1;
+  b.in[0] = p.D;  // org[0] picks the slice
   b.in[1] = p.H;
   b.in[2] = p.W;
   b.padl[1] = p.ph;
@@ -124,55 +157,68 @@ inline WinogradPlan winograd_plan(const ::esm::ops::detail::ConvGeom& g) {
   b.Lc[1] = 2;
   b.Lc[2] = p.L2;
   p.slot_floats = p.cin * b.plane();
-  p.v_floats = 16 * p.cin * p.NB;
+  // 3-d: every input slice keeps two row pair slots (see winograd_band3d).
+  p.nslots = p.three_d ? 2 * p.D : 2;
+  p.v_floats = 16 * p.K * p.NB;
   p.m_floats = 16 * p.coutp * p.NB;
   return p;
 }
 
 // Floats of U for winograd_pack_weights: the packed matrices, then room
 // for the unpacked transform it packs from.
-inline int64_t winograd_weight_floats(const WinogradPlan& p) { return 16 * p.ustride + 16 * p.cout * p.cin; }
+inline int64_t winograd_weight_floats(const WinogradPlan& p) {
+  return p.rot * 16 * p.ustride + 16 * p.cout * p.K;
+}
 
-// U[xi] = (G g G^T)[xi] for every (co, ci), packed as the micro-kernel's
-// A panels (pack_panel), one packed matrix per xi, ustride floats apart.
+// U[r][xi] = (G g G^T)[xi] for every (co, kd, ci), packed as the
+// micro-kernel's A panels (pack_panel) over K = KD * Cin: K block s of
+// rotation r holds tap kd = (s - r) mod KD (see winograd_band3d). One
+// packed matrix per (r, xi), ustride floats apart.
+// w: [Cout, Cin, KD, 3, 3].
 inline void winograd_pack_weights(const float* w, const WinogradPlan& p, float* U) {
-  // t[xi][co][ci] first (after the packed matrices: see
+  // t[xi][co][kd * Cin + ci] first (after the packed matrices: see
   // winograd_weight_floats), then packed. Gg = G g: [4][3]; (Gg) G^T: [4][4].
-  float* t = U + 16 * p.ustride;
+  float* t = U + p.rot * 16 * p.ustride;
   for (int64_t co = 0; co < p.cout; ++co)
-    for (int64_t ci = 0; ci < p.cin; ++ci) {
-      const float* k = w + (co * p.cin + ci) * 9;
-      float gg[4][3];
-      for (int j = 0; j < 3; ++j) {
-        const float k0 = k[0 * 3 + j], k1 = k[1 * 3 + j], k2 = k[2 * 3 + j];
-        gg[0][j] = k0;
-        gg[1][j] = 0.5f * (k0 + k1 + k2);
-        gg[2][j] = 0.5f * (k0 - k1 + k2);
-        gg[3][j] = k2;
-      }
-      for (int i = 0; i < 4; ++i) {
-        const float a0 = gg[i][0], a1 = gg[i][1], a2 = gg[i][2];
-        const float u[4] = {a0, 0.5f * (a0 + a1 + a2), 0.5f * (a0 - a1 + a2), a2};
-        for (int j = 0; j < 4; ++j) t[((i * 4 + j) * p.cout + co) * p.cin + ci] = u[j];
-      }
+    for (int64_t ci = 0; ci < p.cin; ++ci)
+      for (int64_t kd = 0; kd < p.KD; ++kd) {
+        const float* k = w + ((co * p.cin + ci) * p.KD + kd) * 9;
+        float gg[4][3];
+        for (int j = 0; j < 3; ++j) {
+          const float k0 = k[0 * 3 + j], k1 = k[1 * 3 + j], k2 = k[2 * 3 + j];
+          gg[0][j] = k0;
+          gg[1][j] = 0.5f * (k0 + k1 + k2);
+          gg[2][j] = 0.5f * (k0 - k1 + k2);
+          gg[3][j] = k2;
+        }
+        for (int i = 0; i < 4; ++i) {
+          const float a0 = gg[i][0], a1 = gg[i][1], a2 = gg[i][2];
+          const float u[4] = {a0, 0.5f * (a0 + a1 + a2), 0.5f * (a0 - a1 + a2), a2};
+          for (int j = 0; j < 4; ++j) t[((i * 4 + j) * p.cout + co) * p.K + kd * p.cin + ci] = u[j];
+        }
     }
   const int64_t panels = ceil_div(p.cout, kMR);
-  for (int xi = 0; xi < 16; ++xi) {
-    const float* tx = t + int64_t(xi) * p.cout * p.cin;
-    for (int64_t pn = 0; pn < panels; ++pn)
-      pack_panel(U + xi * p.ustride, p.cout, p.cin, pn, [&](int64_t m, int64_t k) { return tx[m * p.cin + k]; });
-  }
+  for (int64_t r = 0; r < p.rot; ++r)
+    for (int xi = 0; xi < 16; ++xi) {
+      const float* tx = t + int64_t(xi) * p.cout * p.K;
+      for (int64_t pn = 0; pn < panels; ++pn)
+        pack_panel(U + (r * 16 + xi) * p.ustride, p.cout, p.K, pn, [&](int64_t m, int64_t k) {
+          const int64_t kd = (k / p.cin - r + p.KD) % p.KD;
+          return tx[m * p.K + kd * p.cin + k % p.cin];
+        });
+    }
 }
 
 // Input transform of tiles [tx0, tx0 + nbt) of one tile row: rows r0..r3
 // of each channel's even (E) and odd (O) phase rows come from the two row
 // pair slots (lo: padded rows 2ty, 2ty+1; hi: 2ty+2, 2ty+3). V: per xi,
-// per kNR tiles, Cin rows of kNR floats.
+// per kNR tiles, K rows of kNR floats, of which this writes Cin rows from
+// V on (3-d: V points at its ring slot's rows).
 inline void winograd_input_transform(const WinogradPlan& p, const float* lo, const float* hi, int64_t tx0,
                                      int64_t nbt, float* V) {
   const int64_t plane = p.pair.plane(), L2 = p.L2, prow = 2 * L2;  // prow: a phase's two rows
   const int64_t ngroups = nbt / kNR;
-  const int64_t xstride = ngroups * p.cin * kNR;  // floats between xi blocks of V
+  const int64_t xstride = ngroups * p.K * kNR;  // floats between xi blocks of V
   for (int64_t ci = 0; ci < p.cin; ++ci) {
     const float* rowp[4] = {lo + ci * plane, lo + ci * plane + L2, hi + ci * plane, hi + ci * plane + L2};
     for (int64_t j = 0; j < nbt; j += kW) {
@@ -189,7 +235,7 @@ inline void winograd_input_transform(const WinogradPlan& p, const float* lo, con
         t[r][2] = vsub(d2, d1);
         t[r][3] = vsub(d1, d3);
       }
-      float* vb = V + (j / kNR) * p.cin * kNR + ci * kNR + j % kNR;
+      float* vb = V + (j / kNR) * p.K * kNR + ci * kNR + j % kNR;
       for (int c = 0; c < 4; ++c) {
         // B^T (d B): combine rows.
         vstore(vb + (0 * 4 + c) * xstride, vsub(t[0][c], t[2][c]));
@@ -201,18 +247,19 @@ inline void winograd_input_transform(const WinogradPlan& p, const float* lo, con
   }
 }
 
-// M[xi][co][j] = sum_ci U[xi][co][ci] V[xi][ci][j] for the block's tiles.
+// M[xi][co][j] = sum_k U[xi][co][k] V[xi][k][j] for the block's tiles
+// (U: one rotation's 16 packed matrices).
 inline void winograd_gemm(const WinogradPlan& p, const float* U, const float* V, int64_t nbt, float* M) {
   const int64_t ngroups = nbt / kNR, panels = p.coutp / kMR;
-  const int64_t xstride = ngroups * p.cin * kNR;
+  const int64_t xstride = ngroups * p.K * kNR;
   for (int xi = 0; xi < 16; ++xi) {
     const float* Ux = U + xi * p.ustride;
     float* Mx = M + int64_t(xi) * p.coutp * p.NB;
     for (int64_t q = 0; q < ngroups; ++q) {
-      const float* Vq = V + xi * xstride + q * p.cin * kNR;
+      const float* Vq = V + xi * xstride + q * p.K * kNR;
       for (int64_t pn = 0; pn < panels; ++pn) {
         vf c[kMR][kNV];
-        tile_accumulate<kMR>(p.cin, Ux + pn * p.cin * kMR, Vq, nullptr, c);
+        tile_accumulate<kMR>(p.K, Ux + pn * p.K * kMR, Vq, nullptr, c);
         float* m = Mx + pn * kMR * p.NB + q * kNR;
         unroll<kMR>([&](auto r) ESM_INLINE_LAMBDA {
           unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { vstore(m + r * p.NB + v * kW, c[r][v]); });
@@ -228,7 +275,7 @@ struct WinogradOutput {
   const WinogradPlan& p;
   const float* M;
   const float* bias;
-  float* y;  // image n's output [Cout, OH, OW]
+  float* y;  // output slice od of image n: channel co's plane [OH, OW] at y + co * OD*OH*OW
   int64_t ty, tx0, nbt;
 
   template <Activation A>
@@ -238,7 +285,7 @@ struct WinogradOutput {
     const int64_t mstride = p.coutp * p.NB;  // floats between xi blocks of M
     for (int64_t co = 0; co < p.cout; ++co) {
       const vf b = vset(bias ? bias[co] : 0.0f);
-      float* y0 = y + (co * p.OH + oy) * p.OW;
+      float* y0 = y + (co * p.OD * p.OH + oy) * p.OW;
       float* y1 = y0 + p.OW;
       for (int64_t j = 0; j < nbt; j += kW) {
         const int64_t tx = tx0 + j;
@@ -274,12 +321,19 @@ struct WinogradOutput {
 };
 
 inline Scratch& winograd_scratch() { return thread_scratch<ScratchUse::Winograd>(); }
+
+// Zeroes ring slot V (Cin rows per xi and kNR tiles) of a 3-d block of nbt tiles.
+inline void winograd_zero_slot(const WinogradPlan& p, int64_t nbt, float* V) {
+  const int64_t ngroups = nbt / kNR;
+  for (int64_t b = 0; b < 16 * ngroups; ++b)
+    std::memset(V + b * p.K * kNR, 0, sizeof(float) * static_cast<std::size_t>(p.cin * kNR));
+}
 // Floats of a thread's scratch for winograd_band: two row pair slots, V, M.
 inline int64_t winograd_scratch_floats(const WinogradPlan& p) {
-  return 2 * p.slot_floats + p.v_floats + p.m_floats + 64;
+  return p.nslots * p.slot_floats + p.v_floats + p.m_floats + 64;
 }
 
-// Tile rows [ty0, ty1) of image n, on the calling thread.
+// Tile rows [ty0, ty1) of image n, on the calling thread (2-d).
 inline void winograd_band(const float* x, const float* U, const float* bias, float* y, const WinogradPlan& p,
                           Activation act, int64_t ty0, int64_t ty1) {
   float* base = winograd_scratch().get(static_cast<std::size_t>(winograd_scratch_floats(p)));
@@ -306,18 +360,62 @@ inline void winograd_band(const float* x, const float* U, const float* bias, flo
   }
 }
 
+// Tile rows [ty0, ty1) of every output slice of image n, on the calling
+// thread (3-d; see the top of this file). Every input slice id has two row
+// pair slots, pair t in slot t mod 2, so that per tile row each slice's
+// rows are copied once (its upper pair, which is the next tile row's lower
+// one). Then per block of NB tiles the input slices id = -pd .. OD - 1 -
+// pd + KD - 1 are visited once each: slice id goes to ring slot id mod KD
+// of V (zeros outside [0, D)); after it, output slice od = id + pd - (KD - 1)
+// has all its KD slices in the ring.
+inline void winograd_band3d(const float* x, const float* U, const float* bias, float* y, const WinogradPlan& p,
+                            Activation act, int64_t ty0, int64_t ty1) {
+  float* pairs = winograd_scratch().get(static_cast<std::size_t>(winograd_scratch_floats(p)));
+  float* V = pairs + p.nslots * p.slot_floats;
+  float* M = V + p.v_floats;
+  PhaseBuffer b = p.pair;
+  const int64_t rows = p.cin * b.rows_per_channel();
+  auto slot = [&](int64_t id, int64_t pair_index) { return pairs + (2 * id + (pair_index & 1)) * p.slot_floats; };
+  auto fill = [&](int64_t id, int64_t pair_index) {
+    b.org[0] = id;
+    b.org[1] = 2 * pair_index;
+    fill_phase_rows(x, b, slot(id, pair_index), 0, rows);
+  };
+  const int64_t plane = p.OH * p.OW;
+  for (int64_t id = 0; id < p.D; ++id) fill(id, ty0);
+  for (int64_t ty = ty0; ty < ty1; ++ty) {
+    for (int64_t id = 0; id < p.D; ++id) fill(id, ty + 1);
+    for (int64_t tx0 = 0; tx0 < p.TX; tx0 += p.NB) {
+      const int64_t nbt = std::min(p.NB, p.TXr - tx0);
+      for (int64_t id = -p.pd; id < p.OD - p.pd + p.KD - 1; ++id) {
+        float* Vs = V + ((id % p.KD + p.KD) % p.KD) * p.cin * kNR;
+        if (id < 0 || id >= p.D) winograd_zero_slot(p, nbt, Vs);
+        else winograd_input_transform(p, slot(id, ty), slot(id, ty + 1), tx0, nbt, Vs);
+        const int64_t od = id + p.pd - (p.KD - 1);
+        if (od < 0) continue;
+        const int64_t r = ((od - p.pd) % p.KD + p.KD) % p.KD;
+        winograd_gemm(p, U + r * 16 * p.ustride, V, nbt, M);
+        with_activation(act, WinogradOutput{p, M, bias, y + od * plane, ty, tx0, nbt});
+      }
+    }
+  }
+}
+
 }  // namespace detail
 
-// y = act(conv2d(x, w) + bias) for a geometry winograd_supported accepts.
-// x: [N, Cin, H, W], w: [Cout, Cin, 3, 3], bias: [Cout] or null,
-// y: [N, Cout, OH, OW] (OH = H + 2*pad_h - 2, OW = W + 2*pad_w - 2).
+// y = act(conv(x, w) + bias) for a geometry winograd_supported accepts.
+// conv2d: x: [N, Cin, H, W], w: [Cout, Cin, 3, 3], y: [N, Cout, OH, OW]
+// (OH = H + 2*pad_h - 2, OW = W + 2*pad_w - 2); conv3d: x: [N, Cin, D, H, W],
+// w: [Cout, Cin, KD, 3, 3], y: [N, Cout, OD, OH, OW] (OD = D + 2*pad_d - KD + 1).
+// bias: [Cout] or null.
 inline void conv_winograd(const float* x, const float* w, const float* bias, float* y,
                           const ::esm::ops::detail::ConvGeom& g, Activation act) {
   ESM_CHECK(winograd_supported(g));
   const detail::WinogradPlan p = detail::winograd_plan(g);
   float* U = ::esm::ops::simd::detail::scratch_weights().get(static_cast<std::size_t>(detail::winograd_weight_floats(p)));
   detail::winograd_pack_weights(w, p, U);
-  const int64_t in_img = p.cin * p.H * p.W, out_img = p.cout * p.OH * p.OW;
+  const int64_t in_img = p.cin * p.D * p.H * p.W, out_img = p.cout * p.OD * p.OH * p.OW;
+  const auto band_fn = p.three_d ? detail::winograd_band3d : detail::winograd_band;
   // Bands of tile rows: about four per thread, so that the dynamic
   // schedule evens out; each band copies one row pair more than it uses.
   const int nt = ::esm::ops::simd::detail::on_one_thread() ? 1 : num_threads();
@@ -326,7 +424,7 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
   if (nt == 1) {
     for (int64_t t = 0; t < tasks; ++t) {
       const int64_t n = t / nbands, ty0 = (t % nbands) * band;
-      detail::winograd_band(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
+      band_fn(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
     }
     return;
   }
@@ -345,7 +443,7 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
     for (int64_t t = 0; t < tasks; ++t) {
       err.run([&] {
         const int64_t n = t / nbands, ty0 = (t % nbands) * band;
-        detail::winograd_band(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
+        band_fn(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
       });
     }
   }
