@@ -9,8 +9,9 @@
 // activation and for ReLU/ReLU6; with GELU/SiLU/Sigmoid it uses the SIMD
 // epilogue of the conv fast paths, |fast - ref| <= 1e-6 + 1e-6 |ref|
 // (that epilogue is within 4.8e-7 of the scalar functions, test_ops_fast).
-// gwc_volume's fast path does the reference's arithmetic in a vectorisable
-// order (same operations per element): bit-identical. squeeze_excite's fast
+// gwc_volume's and norm_corr_volume's fast paths do the reference's
+// arithmetic in a vectorisable order (same operations per element):
+// bit-identical. squeeze_excite's fast
 // path sums the channel mean in double with 8 partial sums instead of one
 // chain: the float mean may differ in its last bit, so
 // |fast - ref| <= 1e-6 + 1e-6 |ref| (a wrong gate moves outputs by >1e-2). The model run from a NaN-poisoned arena (ESM_ARENA_POISON)
@@ -159,6 +160,55 @@ TEST_CASE("fast gwc_volume equals the reference bit for bit") {
     ops::gwc_volume(l, r, got, p);
     ESM_CHECK_CLOSE(got, want, 0.0, 0.0, "gwc_volume");
   }
+}
+
+TEST_CASE("fast norm_corr_volume (whole and in slices) equals the reference bit for bit") {
+  struct C {
+    Shape f;
+    int max_disp;
+  };
+  // max_disp > W: planes that are all zero; odd widths: vector tails; N = 2.
+  const C cases[] = {{Shape{1, 64, 6, 19}, 12}, {Shape{1, 3, 5, 7}, 9}, {Shape{2, 8, 4, 33}, 5}, {Shape{1, 48, 24, 78}, 24}};
+  uint64_t seed = 600;
+  const int saved = esm::num_threads();
+  for (const C& c : cases) {
+    CAPTURE(c.f.str());
+    Tensor l = random_tensor(c.f, seed++), r = random_tensor(c.f, seed++);
+    // an all-zero pixel on each side: its normalised features are exact zeros
+    for (int64_t ch = 0; ch < c.f[1]; ++ch) {
+      l.data<float>()[ch * c.f[2] * c.f[3] + 2] = 0.0f;
+      r.data<float>()[ch * c.f[2] * c.f[3] + 1] = 0.0f;
+    }
+    ops::NormCorrVolumeParams p;
+    p.max_disp = c.max_disp;
+    const Tensor want = ops::norm_corr_volume_ref(l, r, p);
+    for (int threads : {1, 2}) {
+      CAPTURE(threads);
+      esm::set_num_threads(threads);
+      Tensor got = Tensor::full(want.shape(), 1e30f);
+      ops::norm_corr_volume(l, r, got, p);
+      ESM_CHECK_CLOSE(got, want, 0.0, 0.0, "norm_corr_volume");
+      // disparities -1 .. 3 and D - 2 .. D + 1 as the cost stem asks for them (zeros outside [0, D))
+      for (int64_t d0 : {int64_t(-1), int64_t(c.max_disp - 2)}) {
+        CAPTURE(d0);
+        const int64_t nd = 4, N = c.f[0], HW = c.f[2] * c.f[3];
+        Tensor part = Tensor::full(Shape{N, 1, nd, c.f[2], c.f[3]}, 1e30f);
+        ops::norm_corr_volume_slices(l, r, part, d0, p);
+        for (int64_t n = 0; n < N; ++n)
+          for (int64_t j = 0; j < nd; ++j) {
+            const int64_t d = d0 + j;
+            const float* g = part.data<float>() + (n * nd + j) * HW;
+            int64_t bad = 0;
+            for (int64_t i = 0; i < HW; ++i) {
+              const float w = d < 0 || d >= c.max_disp ? 0.0f : want.data<float>()[(n * c.max_disp + d) * HW + i];
+              if (!(g[i] == w)) ++bad;
+            }
+            CHECK(bad == 0);
+          }
+      }
+    }
+  }
+  esm::set_num_threads(saved);
 }
 
 TEST_CASE("fast squeeze_excite equals the reference") {

@@ -228,10 +228,37 @@ inline Tensor norm_corr_volume_ref(const Tensor& fl, const Tensor& fr, const Nor
   return y;
 }
 
+namespace detail {
+// normalize_pixels' arithmetic (per pixel: the double sum of squares in
+// channel order, one float sqrt + eps, one float division per value)
+// reorganised to run along pixels, channels outermost, so that it reads
+// each channel plane in order and vectorises: bit-identical. `acc`, `denom`:
+// HW doubles and floats of scratch.
+inline void normalize_pixels_rows(const float* f, int64_t C, int64_t HW, float eps, float* out, double* acc,
+                                  float* denom) {
+  for (int64_t i = 0; i < HW; ++i) acc[i] = 0.0;
+  for (int64_t c = 0; c < C; ++c) {
+    const float* fc = f + c * HW;
+    // a float times a float is exact in double: contracting this into an
+    // FMA cannot change the sum
+    for (int64_t i = 0; i < HW; ++i) acc[i] += static_cast<double>(fc[i]) * fc[i];
+  }
+  for (int64_t i = 0; i < HW; ++i) denom[i] = static_cast<float>(std::sqrt(acc[i])) + eps;
+  for (int64_t c = 0; c < C; ++c) {
+    const float* fc = f + c * HW;
+    float* oc = out + c * HW;
+    for (int64_t i = 0; i < HW; ++i) oc[i] = fc[i] / denom[i];
+  }
+}
+}  // namespace detail
+
 // Disparities d0 .. d0 + nd - 1 only, into y [N, 1, nd, H, W] (zeros for a
 // disparity outside [0, max_disp)), with the reference's arithmetic
-// (bit-identical to the matching slices of norm_corr_volume_ref). The
-// normalised features live in this thread's scratch, kept between calls.
+// (bit-identical to the matching slices of norm_corr_volume_ref), laid out
+// as gwc_volume_slices: the features normalised once per image (channels
+// outermost), then one task per disparity plane (OpenMP), per row a double
+// accumulator row over x, channels outermost. The normalised features
+// live in the calling thread's scratch, kept between calls.
 inline void norm_corr_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int64_t d0,
                                     const NormCorrVolumeParams& p) {
   require_f32(fl, 4, "norm_corr_volume", "fl");
@@ -244,35 +271,58 @@ inline void norm_corr_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& 
               Shape{full[0], 1, nd, full[3], full[4]}.str());
   const int64_t N = fl.dim(0), C = fl.dim(1), H = fl.dim(2), W = fl.dim(3), D = p.max_disp, HW = H * W;
   thread_local std::vector<float> nl, nr;
+  thread_local std::vector<double> norms;
+  thread_local std::vector<float> denom;
   if (nl.size() < static_cast<std::size_t>(C * HW)) {
     nl.resize(static_cast<std::size_t>(C * HW));
     nr.resize(static_cast<std::size_t>(C * HW));
   }
+  if (norms.size() < static_cast<std::size_t>(HW)) {
+    norms.resize(static_cast<std::size_t>(HW));
+    denom.resize(static_cast<std::size_t>(HW));
+  }
+  const float* L = nl.data();
+  const float* R = nr.data();
   float* py = y.data<float>();
   for (int64_t n = 0; n < N; ++n) {
-    detail::normalize_pixels(fl.data<float>() + n * C * HW, C, HW, p.eps, nl.data());
-    detail::normalize_pixels(fr.data<float>() + n * C * HW, C, HW, p.eps, nr.data());
-    for (int64_t j = 0; j < nd; ++j) {
-      const int64_t d = d0 + j;
-      float* V = py + (n * nd + j) * HW;
-      if (d < 0 || d >= D) {
-        std::fill(V, V + HW, 0.0f);
-        continue;
-      }
-      for (int64_t h = 0; h < H; ++h)
-        for (int64_t x = 0; x < W; ++x) {
-          if (x < d) {
-            V[h * W + x] = 0.0f;
-            continue;
-          }
-          double s = 0.0;
-          for (int64_t c = 0; c < C; ++c) {
-            const float prod = nl[static_cast<std::size_t>(c * HW + h * W + x)] *
-                               nr[static_cast<std::size_t>(c * HW + h * W + x - d)];
-            s += prod;
-          }
-          V[h * W + x] = static_cast<float>(s) / static_cast<float>(C);
+    detail::normalize_pixels_rows(fl.data<float>() + n * C * HW, C, HW, p.eps, nl.data(), norms.data(), denom.data());
+    detail::normalize_pixels_rows(fr.data<float>() + n * C * HW, C, HW, p.eps, nr.data(), norms.data(), denom.data());
+    float* Vn = py + n * nd * HW;
+#if defined(_OPENMP)
+#pragma omp parallel if (nd * HW * C >= (int64_t(1) << 16))
+#endif
+    {
+      // This thread's accumulator row (kept between calls: no allocation in steady state).
+      thread_local std::vector<double> acc;
+      if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
+#if defined(_OPENMP)
+#pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
+#endif
+      for (int64_t j = 0; j < nd; ++j) {
+        const int64_t d = d0 + j;
+        float* V = Vn + j * HW;
+        if (d < 0 || d >= D) {
+          std::fill(V, V + HW, 0.0f);
+          continue;
         }
+        const int64_t x0 = d < W ? d : W, nx = W - x0;
+        double* a = acc.data();
+        for (int64_t h = 0; h < H; ++h) {
+          float* Vr = V + h * W;
+          for (int64_t x = 0; x < x0; ++x) Vr[x] = 0.0f;
+          if (nx <= 0) continue;
+          for (int64_t x = 0; x < nx; ++x) a[x] = 0.0;
+          for (int64_t c = 0; c < C; ++c) {
+            const float* Lr = L + c * HW + h * W + x0;
+            const float* Rr = R + c * HW + h * W;  // x - d, x >= d
+            for (int64_t x = 0; x < nx; ++x) {
+              const float prod = Lr[x] * Rr[x];
+              a[x] += prod;
+            }
+          }
+          for (int64_t x = 0; x < nx; ++x) Vr[x0 + x] = static_cast<float>(a[x]) / static_cast<float>(C);
+        }
+      }
     }
   }
 }
