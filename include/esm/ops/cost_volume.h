@@ -89,6 +89,40 @@ inline Tensor gwc_volume_ref(const Tensor& fl, const Tensor& fr, const GwcVolume
   return y;
 }
 
+namespace detail {
+// This thread's accumulator row for correlate_plane: W doubles, kept
+// between calls (no allocation in steady state).
+inline double* correlate_acc(int64_t W) {
+  thread_local std::vector<double> acc;
+  if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
+  return acc.data();
+}
+// One disparity plane d of a correlation volume, the reference's
+// arithmetic in a vectorisable order: V[h, x] = float(sum over c < chans,
+// in order, in double, of the float products L[c, h, x] * R[c, h, x - d])
+// / chans, 0 where x < d. L, R: [chans, H, W] planes HW apart; acc: W
+// doubles of scratch; V: [H, W].
+inline void correlate_plane(const float* L, const float* R, int64_t chans, int64_t H, int64_t W, int64_t d,
+                            double* acc, float* V) {
+  const int64_t HW = H * W, x0 = d < W ? d : W, nx = W - x0;
+  for (int64_t h = 0; h < H; ++h) {
+    float* Vr = V + h * W;
+    for (int64_t x = 0; x < x0; ++x) Vr[x] = 0.0f;
+    if (nx <= 0) continue;
+    for (int64_t x = 0; x < nx; ++x) acc[x] = 0.0;
+    for (int64_t c = 0; c < chans; ++c) {
+      const float* Lr = L + c * HW + h * W + x0;
+      const float* Rr = R + c * HW + h * W;  // x - d, x >= d
+      for (int64_t x = 0; x < nx; ++x) {
+        const float prod = Lr[x] * Rr[x];
+        acc[x] += prod;
+      }
+    }
+    for (int64_t x = 0; x < nx; ++x) Vr[x0 + x] = static_cast<float>(acc[x]) / static_cast<float>(chans);
+  }
+}
+}  // namespace detail
+
 // Fast path: the reference's arithmetic (float products, summed in double in
 // channel order, one rounding, then / Cg) reorganised so that it vectorises:
 // one task per (n, g, d) plane (OpenMP), per row a double accumulator row
@@ -118,9 +152,7 @@ inline void gwc_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int
 #pragma omp parallel if (planes * HW * Cg >= (int64_t(1) << 16))
 #endif
   {
-    // This thread's accumulator row (kept between calls: no allocation in steady state).
-    thread_local std::vector<double> acc;
-    if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
+    double* acc = detail::correlate_acc(W);
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
@@ -132,25 +164,7 @@ inline void gwc_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& y, int
         std::fill(V, V + HW, 0.0f);
         continue;
       }
-      const float* L = pl + (n * C + g * Cg) * HW;
-      const float* R = pr + (n * C + g * Cg) * HW;
-      const int64_t x0 = d < W ? d : W, nx = W - x0;
-      double* a = acc.data();
-      for (int64_t h = 0; h < H; ++h) {
-        float* Vr = V + h * W;
-        for (int64_t x = 0; x < x0; ++x) Vr[x] = 0.0f;
-        if (nx <= 0) continue;
-        for (int64_t x = 0; x < nx; ++x) a[x] = 0.0;
-        for (int64_t c = 0; c < Cg; ++c) {
-          const float* Lr = L + c * HW + h * W + x0;
-          const float* Rr = R + c * HW + h * W;  // x - d, x >= d
-          for (int64_t x = 0; x < nx; ++x) {
-            const float prod = Lr[x] * Rr[x];
-            a[x] += prod;
-          }
-        }
-        for (int64_t x = 0; x < nx; ++x) Vr[x0 + x] = static_cast<float>(a[x]) / static_cast<float>(Cg);
-      }
+      detail::correlate_plane(pl + (n * C + g * Cg) * HW, pr + (n * C + g * Cg) * HW, Cg, H, W, d, acc, V);
     }
   }
 }
@@ -292,9 +306,7 @@ inline void norm_corr_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& 
 #pragma omp parallel if (nd * HW * C >= (int64_t(1) << 16))
 #endif
     {
-      // This thread's accumulator row (kept between calls: no allocation in steady state).
-      thread_local std::vector<double> acc;
-      if (acc.size() < static_cast<std::size_t>(W > 0 ? W : 1)) acc.resize(static_cast<std::size_t>(W > 0 ? W : 1));
+      double* acc = detail::correlate_acc(W);
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
@@ -305,23 +317,7 @@ inline void norm_corr_volume_slices(const Tensor& fl, const Tensor& fr, Tensor& 
           std::fill(V, V + HW, 0.0f);
           continue;
         }
-        const int64_t x0 = d < W ? d : W, nx = W - x0;
-        double* a = acc.data();
-        for (int64_t h = 0; h < H; ++h) {
-          float* Vr = V + h * W;
-          for (int64_t x = 0; x < x0; ++x) Vr[x] = 0.0f;
-          if (nx <= 0) continue;
-          for (int64_t x = 0; x < nx; ++x) a[x] = 0.0;
-          for (int64_t c = 0; c < C; ++c) {
-            const float* Lr = L + c * HW + h * W + x0;
-            const float* Rr = R + c * HW + h * W;  // x - d, x >= d
-            for (int64_t x = 0; x < nx; ++x) {
-              const float prod = Lr[x] * Rr[x];
-              a[x] += prod;
-            }
-          }
-          for (int64_t x = 0; x < nx; ++x) Vr[x0 + x] = static_cast<float>(a[x]) / static_cast<float>(C);
-        }
+        detail::correlate_plane(L, R, C, H, W, d, acc, V);
       }
     }
   }
