@@ -99,9 +99,10 @@ inline bool winograd_worthwhile(const ::esm::ops::detail::ConvGeom& g) {
 namespace detail {
 
 // Tiles per micro-kernel column block of the GEMM: the V and M blocks of
-// one tile block ((Cin + Cout) x 16 x NB floats) stay within ~128 KiB.
-inline int64_t winograd_block_tiles(int64_t cin, int64_t coutp) {
-  const int64_t nb = (int64_t(32) << 10) / (16 * (cin + coutp));
+// one tile block ((K + Cout) x 16 x NB floats, K = KD * Cin the reduction
+// length) stay within ~128 KiB.
+inline int64_t winograd_block_tiles(int64_t k, int64_t coutp) {
+  const int64_t nb = (int64_t(32) << 10) / (16 * (k + coutp));
   return std::max<int64_t>(1, nb / kNR) * kNR;
 }
 
@@ -328,7 +329,8 @@ inline void winograd_zero_slot(const WinogradPlan& p, int64_t nbt, float* V) {
   for (int64_t b = 0; b < 16 * ngroups; ++b)
     std::memset(V + b * p.K * kNR, 0, sizeof(float) * static_cast<std::size_t>(p.cin * kNR));
 }
-// Floats of a thread's scratch for winograd_band: two row pair slots, V, M.
+// Floats of a thread's scratch for winograd_band / winograd_band3d: the
+// row pair slots (2-d: two; 3-d: two per input slice), V, M.
 inline int64_t winograd_scratch_floats(const WinogradPlan& p) {
   return p.nslots * p.slot_floats + p.v_floats + p.m_floats + 64;
 }
