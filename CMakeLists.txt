@@ -132,8 +132,10 @@ if(ESM_CUDA)
       target_compile_definitions(${_t} PRIVATE ESM_HAVE_CUDA=1)
     endif()
   endforeach()
-  if(TARGET test_cli)
-    target_compile_definitions(test_cli PRIVATE ESM_HAVE_CUDA=1)
+  # (test_cli's executable: a unity group's when ESM_TEST_UNITY, tests/CMakeLists.txt;
+  # no other file of its group reads ESM_HAVE_CUDA)
+  if(ESM_TEST_TARGET_test_cli AND TARGET ${ESM_TEST_TARGET_test_cli})
+    target_compile_definitions(${ESM_TEST_TARGET_test_cli} PRIVATE ESM_HAVE_CUDA=1)
   endif()
 endif()
 # tests/test_cuda_cli.cpp runs the tools (with or without the backend).

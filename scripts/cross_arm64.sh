@@ -16,6 +16,7 @@ BUILD=${ESM_ARM64_BUILD_DIR:-build-arm64}
 tests=(test_core test_ops_conv test_ops_fast test_ops_fast_misc test_ops_misc)
 cmake -S . -B "$BUILD" -DCMAKE_TOOLCHAIN_FILE=cmake/aarch64-linux-gnu.cmake -DCMAKE_BUILD_TYPE=Release \
   -DESM_NATIVE=OFF -DESM_CUDA=OFF -DESM_BUILD_BENCH=OFF -DESM_BUILD_EXAMPLES=OFF -DESM_INSTALL=OFF
-cmake --build "$BUILD" -j "$(nproc)" --target "${tests[@]}"
+# the five files are one unity group's executable (tests/CMakeLists.txt, ESM_TEST_UNITY)
+cmake --build "$BUILD" -j "$(nproc)" --target tests_ops
 ctest --test-dir "$BUILD" --output-on-failure -j "$(nproc)" -R "^($(IFS='|'; echo "${tests[*]}"))\$"
 echo "cross_arm64: AArch64 (NEON) build: ${tests[*]} passed under qemu"

@@ -11,5 +11,5 @@ if [ -x "$BUILD/esm-depth" ]; then
     --right examples/data/right.png --out-color demo_disparity.png --out-pfm demo_disparity.pfm
 else
   # esm-depth lands with the model; until then run the smoke test.
-  "$BUILD/tests/test_core"
+  ctest --test-dir "$BUILD" -R '^test_core$' --output-on-failure
 fi
