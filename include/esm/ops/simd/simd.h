@@ -86,6 +86,7 @@ ESM_ALWAYS_INLINE vf vload(const float* p) { return vf(ESM_VX(loadu_ps)(p)); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { ESM_VX(storeu_ps)(p, v); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(ESM_VX(set1_ps)(s)); }
 ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fmadd_ps)(a, b, c)); }
+ESM_ALWAYS_INLINE vf vfnma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fnmadd_ps)(a, b, c)); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(ESM_VX(add_ps)(a, b)); }
 ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return vf(ESM_VX(sub_ps)(a, b)); }
 #undef ESM_VX
@@ -95,6 +96,7 @@ ESM_ALWAYS_INLINE vf vload(const float* p) { return vf::load_unaligned(p); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(s); }
 ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return xsimd::fma(a, b, c); }
+ESM_ALWAYS_INLINE vf vfnma(const vf& a, const vf& b, const vf& c) { return xsimd::fnma(a, b, c); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return a + b; }
 ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return a - b; }
 #endif
@@ -112,14 +114,14 @@ ESM_ALWAYS_INLINE vf v_relu6(const vf& x) { return xsimd::min(xsimd::max(x, vf(0
 // <= 1.2e-7 relative), 2^n through the exponent bits.
 ESM_ALWAYS_INLINE vf v_exp_small_neg(const vf& x) {
   const vf n = xsimd::nearbyint(x * vf(1.44269504088896341f));
-  vf r = xsimd::fnma(n, vf(0.693145751953125f), x);
-  r = xsimd::fnma(n, vf(1.428606765330187045e-06f), r);
-  vf p = xsimd::fma(vf(1.0f / 720.0f), r, vf(1.0f / 120.0f));
-  p = xsimd::fma(p, r, vf(1.0f / 24.0f));
-  p = xsimd::fma(p, r, vf(1.0f / 6.0f));
-  p = xsimd::fma(p, r, vf(0.5f));
-  p = xsimd::fma(p, r, vf(1.0f));
-  p = xsimd::fma(p, r, vf(1.0f));
+  vf r = vfnma(n, vf(0.693145751953125f), x);
+  r = vfnma(n, vf(1.428606765330187045e-06f), r);
+  vf p = vfma(vf(1.0f / 720.0f), r, vf(1.0f / 120.0f));
+  p = vfma(p, r, vf(1.0f / 24.0f));
+  p = vfma(p, r, vf(1.0f / 6.0f));
+  p = vfma(p, r, vf(0.5f));
+  p = vfma(p, r, vf(1.0f));
+  p = vfma(p, r, vf(1.0f));
   const xsimd::batch<int32_t> e = (xsimd::to_int(n) + xsimd::batch<int32_t>(127)) << 23;
   return p * xsimd::bitwise_cast<vf>(e);
 }
@@ -136,14 +138,23 @@ ESM_ALWAYS_INLINE vf v_exp_small_neg(const vf& x) {
 // accurate (4.8e-7 absolute against the scalar specification) and S-gwc
 // spends ~20 ms of ~220 ms in GELU epilogues with xsimd::erf
 // (bench/RESULTS.md, 2026-12-22, Zen 3).
+//
+// Both use vfma/vfnma, the intrinsics, not xsimd::fma/fnma: in the tools and
+// tests (large programs) GCC 12 left xsimd::fnma<float, avx512bw> out of line,
+// a call per vector with its operands through memory, which doubled the
+// GELU epilogue's cost (3->16 s2 @384x1248 with GELU: 2.04 -> 1.07 ms on one
+// Zen 5 thread; S-gwc 75 -> 67 ms on two). On AVX2 these are the
+// instructions xsimd used (same bits); xsimd 8 has no AVX-512 fma/fnma and
+// multiplied and added separately there, so on AVX-512 erf's steps now round
+// once instead of twice (GELU still within 5.2e-7 of the scalar GELU).
 ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
   const vf az = xsimd::min(xsimd::abs(z), vf(4.0f));  // erf(4) rounds to 1
-  const vf t = vf(1.0f) / xsimd::fma(vf(0.3275911f), az, vf(1.0f));
-  vf p = xsimd::fma(vf(1.061405429f), t, vf(-1.453152027f));
-  p = xsimd::fma(p, t, vf(1.421413741f));
-  p = xsimd::fma(p, t, vf(-0.284496736f));
-  p = xsimd::fma(p, t, vf(0.254829592f));
-  const vf r = xsimd::fnma(p * t, v_exp_small_neg(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
+  const vf t = vf(1.0f) / vfma(vf(0.3275911f), az, vf(1.0f));
+  vf p = vfma(vf(1.061405429f), t, vf(-1.453152027f));
+  p = vfma(p, t, vf(1.421413741f));
+  p = vfma(p, t, vf(-0.284496736f));
+  p = vfma(p, t, vf(0.254829592f));
+  const vf r = vfnma(p * t, v_exp_small_neg(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
   return xsimd::select(z < vf(0.0f), -r, r);
 }
 ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
