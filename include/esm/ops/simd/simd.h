@@ -14,7 +14,7 @@
 // (esm::apply_activation), measured over [-12, 12] in steps of 1e-5:
 //   GELU:  |simd - scalar| <= 4.8e-7 absolute (<= ~2 ulp for |x| >= 1);
 //          erf itself (v_erf, A&S 7.1.26) within 5.3e-7 of the exact erf
-//   SiLU, Sigmoid: relative error <= 2.3e-7 (xsimd::exp)
+//   SiLU, Sigmoid: relative error <= 2.2e-7 (v_exp; xsimd::exp measured 2.3e-7)
 //   None, ReLU, ReLU6: exact.
 // tests/test_ops_fast.cpp re-measures these bounds.
 #pragma once
@@ -26,6 +26,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <new>
 #include <type_traits>
 #include <utility>
@@ -160,8 +161,36 @@ ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
 ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
   return vf(0.5f) * x * (vf(1.0f) + v_erf(x * vf(0.70710678118654752f)));
 }
-ESM_ALWAYS_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + xsimd::exp(-x)); }
-ESM_ALWAYS_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + xsimd::exp(-x)); }
+// e^x for every x: NaN stays NaN, +inf above 88.7228 (e^x > FLT_MAX), 0
+// below -87.3365 (e^x under FLT_MIN: flushed). Same scheme as v_exp_small_neg
+// with a degree-7 series (truncation <= 5e-9 relative) and 2^n applied in two
+// halves, so that n = 128 (x up to 88.72) does not overflow the exponent.
+// Inline, unlike xsimd::exp, which GCC kept out of line in the tools and
+// tests: a call per vector of SiLU and sigmoid (M-gwc: 2.8% of the time in
+// the call itself).
+ESM_ALWAYS_INLINE vf v_exp(const vf& x) {
+  // max(lo, x), min(hi, .): a NaN x passes through (the second operand is returned)
+  const vf xc = xsimd::min(vf(88.7228f), xsimd::max(vf(-87.3365f), x));
+  const vf n = xsimd::nearbyint(xc * vf(1.44269504088896341f));
+  vf r = vfnma(n, vf(0.693145751953125f), xc);
+  r = vfnma(n, vf(1.428606765330187045e-06f), r);
+  vf p = vfma(vf(1.0f / 5040.0f), r, vf(1.0f / 720.0f));
+  p = vfma(p, r, vf(1.0f / 120.0f));
+  p = vfma(p, r, vf(1.0f / 24.0f));
+  p = vfma(p, r, vf(1.0f / 6.0f));
+  p = vfma(p, r, vf(0.5f));
+  p = vfma(p, r, vf(1.0f));
+  p = vfma(p, r, vf(1.0f));
+  const xsimd::batch<int32_t> ni = xsimd::to_int(n);
+  const xsimd::batch<int32_t> n1 = ni >> 1, n2 = ni - n1;
+  const vf s1 = xsimd::bitwise_cast<vf>((n1 + xsimd::batch<int32_t>(127)) << 23);
+  const vf s2 = xsimd::bitwise_cast<vf>((n2 + xsimd::batch<int32_t>(127)) << 23);
+  const vf e = p * s1 * s2;
+  const vf big = vf(std::numeric_limits<float>::infinity());
+  return xsimd::select(x > vf(88.7228f), big, xsimd::select(x < vf(-87.3365f), vf(0.0f), e));
+}
+ESM_ALWAYS_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
+ESM_ALWAYS_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
 #else
 constexpr int kW = 4;
 struct vf {
