@@ -109,20 +109,29 @@ ESM_ALWAYS_INLINE vf v_relu(const vf& x) { return xsimd::max(x, vf(0.0f)); }
 // min/max order chosen so that NaN behaves like the scalar relu6 (NaN -> 6 or 0 is
 // irrelevant for finite inputs; finite inputs are exact).
 ESM_ALWAYS_INLINE vf v_relu6(const vf& x) { return xsimd::min(xsimd::max(x, vf(0.0f)), vf(6.0f)); }
-// e^x for x in [-16.5, 0] (no overflow, underflow or NaN to handle):
-// x = n ln2 + r with |r| <= ln2/2 (Cody-Waite: ln2 in a short head and a
-// tail, so n ln2 is exact), e^r by its Taylor series to r^6 (truncation
-// <= 1.2e-7 relative), 2^n through the exponent bits.
-ESM_ALWAYS_INLINE vf v_exp_small_neg(const vf& x) {
-  const vf n = xsimd::nearbyint(x * vf(1.44269504088896341f));
-  vf r = vfnma(n, vf(0.693145751953125f), x);
-  r = vfnma(n, vf(1.428606765330187045e-06f), r);
-  vf p = vfma(vf(1.0f / 720.0f), r, vf(1.0f / 120.0f));
+// The two exps' shared steps. x = n ln2 + r with |r| <= ln2/2 (Cody-Waite:
+// ln2 in a short head and a tail, so n ln2 is exact); returns r, sets n.
+ESM_ALWAYS_INLINE vf exp_reduce(const vf& x, vf& n) {
+  n = xsimd::nearbyint(x * vf(1.44269504088896341f));
+  const vf r = vfnma(n, vf(0.693145751953125f), x);
+  return vfnma(n, vf(1.428606765330187045e-06f), r);
+}
+// The last five Horner steps of e^r's Taylor series: `p` is the sum so far of
+// the terms from r^5 up (divided by r^5), these add 1/4!, 1/3!, 1/2, 1 and 1.
+ESM_ALWAYS_INLINE vf exp_series_tail(vf p, const vf& r) {
   p = vfma(p, r, vf(1.0f / 24.0f));
   p = vfma(p, r, vf(1.0f / 6.0f));
   p = vfma(p, r, vf(0.5f));
   p = vfma(p, r, vf(1.0f));
-  p = vfma(p, r, vf(1.0f));
+  return vfma(p, r, vf(1.0f));
+}
+// e^x for x in [-16.5, 0] (no overflow, underflow or NaN to handle): e^r by
+// its Taylor series to r^6 (truncation <= 1.2e-7 relative), 2^n through the
+// exponent bits.
+ESM_ALWAYS_INLINE vf v_exp_small_neg(const vf& x) {
+  vf n;
+  const vf r = exp_reduce(x, n);
+  const vf p = exp_series_tail(vfma(vf(1.0f / 720.0f), r, vf(1.0f / 120.0f)), r);
   const xsimd::batch<int32_t> e = (xsimd::to_int(n) + xsimd::batch<int32_t>(127)) << 23;
   return p * xsimd::bitwise_cast<vf>(e);
 }
@@ -171,16 +180,9 @@ ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
 ESM_ALWAYS_INLINE vf v_exp(const vf& x) {
   // max(lo, x), min(hi, .): a NaN x passes through (the second operand is returned)
   const vf xc = xsimd::min(vf(88.7228f), xsimd::max(vf(-87.3365f), x));
-  const vf n = xsimd::nearbyint(xc * vf(1.44269504088896341f));
-  vf r = vfnma(n, vf(0.693145751953125f), xc);
-  r = vfnma(n, vf(1.428606765330187045e-06f), r);
-  vf p = vfma(vf(1.0f / 5040.0f), r, vf(1.0f / 720.0f));
-  p = vfma(p, r, vf(1.0f / 120.0f));
-  p = vfma(p, r, vf(1.0f / 24.0f));
-  p = vfma(p, r, vf(1.0f / 6.0f));
-  p = vfma(p, r, vf(0.5f));
-  p = vfma(p, r, vf(1.0f));
-  p = vfma(p, r, vf(1.0f));
+  vf n;
+  const vf r = exp_reduce(xc, n);
+  const vf p = exp_series_tail(vfma(vfma(vf(1.0f / 5040.0f), r, vf(1.0f / 720.0f)), r, vf(1.0f / 120.0f)), r);
   const xsimd::batch<int32_t> ni = xsimd::to_int(n);
   const xsimd::batch<int32_t> n1 = ni >> 1, n2 = ni - n1;
   const vf s1 = xsimd::bitwise_cast<vf>((n1 + xsimd::batch<int32_t>(127)) << 23);
