@@ -58,6 +58,15 @@ inline Tensor pixel_shuffle_ref(const Tensor& x, const PixelShuffleParams& p) {
 // r source rows, then the activation in place with the SIMD epilogue
 // (simd::activation_inplace, as the conv fast paths: None/ReLU/ReLU6 exact,
 // GELU/SiLU/Sigmoid within ~1e-6 of the scalar apply_activation).
+namespace detail {
+// dst[w * R + j] = src[j * plane + w] for w < W, j < R.
+template <int R>
+inline void interleave_rows(float* ESM_RESTRICT dst, const float* ESM_RESTRICT src, int64_t plane, int64_t W) {
+  for (int64_t w = 0; w < W; ++w)
+    for (int j = 0; j < R; ++j) dst[w * R + j] = src[j * plane + w];
+}
+}  // namespace detail
+
 inline void pixel_shuffle_fast(const Tensor& x, Tensor& y, const PixelShuffleParams& p = {}) {
   require_f32(x, 4, "pixel_shuffle", "x");
   const Shape out = pixel_shuffle_output_shape(x.shape(), p);
@@ -74,9 +83,13 @@ inline void pixel_shuffle_fast(const Tensor& x, Tensor& y, const PixelShufflePar
     const int64_t oh = row % OH, nc = row / OH;
     const int64_t h = oh / r, i = oh % r;
     float* dst = py + row * OW;
-    for (int64_t j = 0; j < r; ++j) {
-      const float* src = px + (nc * r * r + i * r + j) * H * W + h * W;
-      for (int64_t w = 0; w < W; ++w) dst[w * r + j] = src[w];
+    const float* src = px + (nc * r * r + i * r) * H * W + h * W;  // sub-pixel j's plane is j * H * W further
+    switch (r) {  // the network's factors: the r source rows interleaved with contiguous stores, vectorised
+      case 2: detail::interleave_rows<2>(dst, src, H * W, W); break;
+      case 4: detail::interleave_rows<4>(dst, src, H * W, W); break;
+      default:
+        for (int64_t j = 0; j < r; ++j)
+          for (int64_t w = 0; w < W; ++w) dst[w * r + j] = src[j * H * W + w];
     }
     if (p.act != Activation::None) simd::activation_inplace(dst, OW, p.act);
   }
