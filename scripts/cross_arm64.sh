@@ -13,10 +13,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh g++-aarch64-linux-gnu qemu-user
 BUILD=${ESM_ARM64_BUILD_DIR:-build-arm64}
-tests=(test_core test_ops_conv test_ops_fast test_ops_fast_misc test_ops_misc)
 cmake -S . -B "$BUILD" -DCMAKE_TOOLCHAIN_FILE=cmake/aarch64-linux-gnu.cmake -DCMAKE_BUILD_TYPE=Release \
   -DESM_NATIVE=OFF -DESM_CUDA=OFF -DESM_BUILD_BENCH=OFF -DESM_BUILD_EXAMPLES=OFF -DESM_INSTALL=OFF
-# the five files are one unity group's executable (tests/CMakeLists.txt, ESM_TEST_UNITY)
+# The ops group (tests/CMakeLists.txt: _esm_group_ops) is one unity executable,
+# and its tests carry the label `ops`; a file added to the group is run here too.
 cmake --build "$BUILD" -j "$(nproc)" --target tests_ops
-ctest --test-dir "$BUILD" --output-on-failure -j "$(nproc)" -R "^($(IFS='|'; echo "${tests[*]}"))\$"
-echo "cross_arm64: AArch64 (NEON) build: ${tests[*]} passed under qemu"
+ctest --test-dir "$BUILD" --output-on-failure -j "$(nproc)" -L '^ops$' --no-tests=error
+echo "cross_arm64: AArch64 (NEON) build: the ops tests ($(ctest --test-dir "$BUILD" -N -L '^ops$' | grep -c 'Test #')) passed under qemu"
