@@ -807,25 +807,6 @@ ESM_ALWAYS_INLINE void dw_tile_nv(int64_t nv, const float* base, int64_t row, co
   }
 }
 
-// Sanitizer builds (scripts/sanitize.sh, the fuzzers) compile the generic
-// tile loop for every depthwise conv and leave the unrolled regular tiles
-// (dw_tile_k) out: each of those has hundreds of distinct load addresses,
-// every one of which gets its own ASan/UBSan checks, and those builds'
-// compile time is most of CI's. The generic loop reads the same addresses in
-// the same FMA order (dw_tile_k only has them at compile-time offsets), and
-// the Release tests check both against the reference.
-#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
-constexpr bool kDwRegularTiles = false;
-#elif defined(__has_feature)
-#if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
-constexpr bool kDwRegularTiles = false;
-#else
-constexpr bool kDwRegularTiles = true;
-#endif
-#else
-constexpr bool kDwRegularTiles = true;
-#endif
-
 // Whether toff holds the taps of a K x K kernel, K 3 or 5, with stride S,
 // 1 or 2, and dilation 1 on a phase buffer whose rows are `row` floats:
 // toff[i * K + j] == (i % S) * P1 + (j % S) * P2 + (i / S) * row + j / S,
@@ -937,7 +918,7 @@ struct DwChannel {
     int64_t P1 = 0, P2 = 0;
     // (GELU and sigmoid follow no depthwise conv in the networks: they take
     // the generic loop, which keeps the instantiations down.)
-    if constexpr (kDwRegularTiles && A != Activation::GELU && A != Activation::Sigmoid) {
+    if constexpr (A != Activation::GELU && A != Activation::Sigmoid) {
       if (dw_regular_taps(toff, ntap, row, K, S, P1, P2)) {
         if (K == 3 && S == 1) return run_regular<A, 3, 1>(P1, P2);
         if (K == 3 && S == 2) return run_regular<A, 3, 2>(P1, P2);
