@@ -56,14 +56,6 @@
 #define ESM_INLINE_LAMBDA
 #define ESM_RESTRICT
 #endif
-// GCC turns copy and fill loops (even ones written with vector intrinsics)
-// into memcpy/memset calls; on rows of a few hundred bytes the call costs
-// more than the copy. Functions that copy many short rows opt out.
-#if defined(__GNUC__) && !defined(__clang__)
-#define ESM_NO_LIBCALL_LOOPS __attribute__((optimize("no-tree-loop-distribute-patterns")))
-#else
-#define ESM_NO_LIBCALL_LOOPS
-#endif
 
 namespace esm {
 namespace ops {
@@ -98,39 +90,9 @@ ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(ESM
 ESM_ALWAYS_INLINE vf vfnma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fnmadd_ps)(a, b, c)); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(ESM_VX(add_ps)(a, b)); }
 ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return vf(ESM_VX(sub_ps)(a, b)); }
-// p[0, n) = v's first n lanes, 0 <= n <= kW (a row's last, partial vector):
-// a masked store. (A copy through a stack array became `rep movs` per row.)
-// vload_first: p[0, n) in the first n lanes, zeros after (nothing past p + n is read).
-#if defined(__AVX512F__)
-ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
-  _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << n) - 1u), v);
-}
-ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) {
-  return vf(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1u), p));
-}
-#else
-ESM_ALWAYS_INLINE __m256i first_lanes_mask(int64_t n) {
-  const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-  return _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int>(n)), lane);
-}
-ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
-  _mm256_maskstore_ps(p, first_lanes_mask(n), v);
-}
-ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) { return vf(_mm256_maskload_ps(p, first_lanes_mask(n))); }
-#endif
 #undef ESM_VX
 #undef ESM_VX_REG
 #else
-ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
-  alignas(64) float t[kW];
-  v.store_aligned(t);
-  for (int64_t i = 0; i < n; ++i) p[i] = t[i];
-}
-ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) {
-  alignas(64) float t[kW] = {};
-  for (int64_t i = 0; i < n; ++i) t[i] = p[i];
-  return vf::load_aligned(t);
-}
 ESM_ALWAYS_INLINE vf vload(const float* p) { return vf::load_unaligned(p); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(s); }
