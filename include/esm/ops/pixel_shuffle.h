@@ -54,10 +54,6 @@ inline Tensor pixel_shuffle_ref(const Tensor& x, const PixelShuffleParams& p) {
   return y;
 }
 
-// Fast path: one task per output row (OpenMP), the row interleaved from its
-// r source rows, then the activation in place with the SIMD epilogue
-// (simd::activation_inplace, as the conv fast paths: None/ReLU/ReLU6 exact,
-// GELU/SiLU/Sigmoid within ~1e-6 of the scalar apply_activation).
 namespace detail {
 // dst[w * R + j] = src[j * plane + w] for w < W, j < R.
 template <int R>
@@ -67,6 +63,10 @@ inline void interleave_rows(float* ESM_RESTRICT dst, const float* ESM_RESTRICT s
 }
 }  // namespace detail
 
+// Fast path: one task per output row (OpenMP), the row interleaved from its
+// r source rows, then the activation in place with the SIMD epilogue
+// (simd::activation_inplace, as the conv fast paths: None/ReLU/ReLU6 exact,
+// GELU/SiLU/Sigmoid within ~1e-6 of the scalar apply_activation).
 inline void pixel_shuffle_fast(const Tensor& x, Tensor& y, const PixelShuffleParams& p = {}) {
   require_f32(x, 4, "pixel_shuffle", "x");
   const Shape out = pixel_shuffle_output_shape(x.shape(), p);
