@@ -57,6 +57,27 @@
 #define ESM_RESTRICT
 #endif
 
+// The transcendental activations (GELU, SiLU, sigmoid: ~40 vector operations
+// each) are forced inline like the rest, except under AddressSanitizer or
+// ThreadSanitizer, where they are out of line. A GEMM tile's epilogue
+// instantiates every activation on its 24 accumulators (with_activation),
+// and instrumented, those inlined copies made GCC 12's points-to analysis
+// explode: run_tile_packing alone, in a file of its own, took 411 CPU-seconds
+// to compile with -fsanitize=address,undefined and 808 with
+// -fsanitize=address (2-core Zen 5), which put a 5-file sanitizer build of the
+// tests past half an hour. Same operations in the same order either way, so
+// the same bits; only the call is added.
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+#define ESM_ACT_INLINE inline __attribute__((noinline))
+#elif defined(__clang__) && defined(__has_feature)
+#if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
+#define ESM_ACT_INLINE inline __attribute__((noinline))
+#endif
+#endif
+#ifndef ESM_ACT_INLINE
+#define ESM_ACT_INLINE ESM_ALWAYS_INLINE
+#endif
+
 namespace esm {
 namespace ops {
 namespace simd {
@@ -167,7 +188,7 @@ ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
   const vf r = vfnma(p * t, v_exp_small_neg(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
   return xsimd::select(z < vf(0.0f), -r, r);
 }
-ESM_ALWAYS_INLINE vf v_gelu(const vf& x) {
+ESM_ACT_INLINE vf v_gelu(const vf& x) {
   return vf(0.5f) * x * (vf(1.0f) + v_erf(x * vf(0.70710678118654752f)));
 }
 // e^x for every x: NaN stays NaN, +inf above 88.7228 (e^x > FLT_MAX), 0
@@ -191,8 +212,8 @@ ESM_ALWAYS_INLINE vf v_exp(const vf& x) {
   const vf big = vf(std::numeric_limits<float>::infinity());
   return xsimd::select(x > vf(88.7228f), big, xsimd::select(x < vf(-87.3365f), vf(0.0f), e));
 }
-ESM_ALWAYS_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
-ESM_ALWAYS_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
+ESM_ACT_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
+ESM_ACT_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
 #else
 constexpr int kW = 4;
 struct vf {
