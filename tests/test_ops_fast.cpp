@@ -307,7 +307,7 @@ TEST_CASE("fast conv2d: depthwise path matches the reference") {
   std::vector<Case> cases;
   for (int k : {3, 5, 7})
     for (int s : {1, 2})
-      for (int64_t w : {1, 5, 16, 17, 39, 70}) {
+      for (int64_t w : {1, 5, 16, 17, 39, 70, 170}) {  // 170: rows cut into several segments of vectors
         const std::string name = "dw " + std::to_string(k) + "x" + std::to_string(k) + " s" + std::to_string(s) +
                                  " W=" + std::to_string(w);
         cases.push_back(expect(c2(name, 2, 12, 12, 9, w, k, k, {s, s}, {k / 2, k / 2}, 12, Activation::SiLU), D));

@@ -23,8 +23,10 @@
 //                     no intermediate larger than the padded input.
 //   conv_depthwise2d  groups == Cin == Cout (2-d, any kernel/stride/
 //                     dilation): per channel, a phase-split padded copy of
-//                     the plane, then rows of SIMD FMAs along W (4 vectors
-//                     in flight), bias + activation fused.
+//                     the plane, then tiles of 2 rows x up to 5 vectors of
+//                     SIMD FMAs along W, bias + activation fused (3x3 and
+//                     5x5 kernels at stride 1 or 2: taps at compile-time
+//                     offsets, so that rows share their input loads).
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/simd/conv_fast.h directly"
@@ -54,82 +56,154 @@ struct PhaseBuffer {
   int64_t rows_per_channel() const { return s[0] * s[1] * s[2] * Lc[0] * Lc[1]; }
 };
 
+namespace detail {
+// Short runs (a padded row is often 20..700 floats) copied and zeroed
+// inline: a library call per row costs more than the copy.
+// (The tails are one vector ending at n, overlapping the last whole one;
+// the functions that inline these are ESM_NO_LIBCALL_LOOPS.)
+ESM_ALWAYS_INLINE void copy_run(float* ESM_RESTRICT dst, const float* ESM_RESTRICT src, int64_t n) {
+  if (n < kW) {
+    vstore_first(dst, n, vload_first(src, n));
+    return;
+  }
+  int64_t i = 0;
+  for (; i + kW <= n; i += kW) vstore(dst + i, vload(src + i));
+  if (i < n) vstore(dst + n - kW, vload(src + n - kW));
+}
+ESM_ALWAYS_INLINE void zero_run(float* dst, int64_t n) {
+  const vf z = vzero();
+  if (n < kW) {
+    vstore_first(dst, n, z);
+    return;
+  }
+  int64_t i = 0;
+  for (; i + kW <= n; i += kW) vstore(dst + i, z);
+  if (i < n) vstore(dst + n - kW, z);
+}
+// d0[l] = s[2l], d1[l] = s[2l + 1] for l < n: blocks of kW (the compiler
+// turns a block into two loads and two permutes), the last block ending at n
+// (overlapping the one before), so that no scalar remainder runs.
+ESM_ALWAYS_INLINE void deinterleave_block(float* ESM_RESTRICT d0, float* ESM_RESTRICT d1,
+                                          const float* ESM_RESTRICT s) {
+  for (int q = 0; q < kW; ++q) {
+    d0[q] = s[2 * q];
+    d1[q] = s[2 * q + 1];
+  }
+}
+ESM_ALWAYS_INLINE void deinterleave_run(float* ESM_RESTRICT d0, float* ESM_RESTRICT d1, const float* ESM_RESTRICT s,
+                                        int64_t n) {
+  if (n < kW) {
+    for (int64_t l = 0; l < n; ++l) {
+      d0[l] = s[2 * l];
+      d1[l] = s[2 * l + 1];
+    }
+    return;
+  }
+  int64_t l = 0;
+  for (; l + kW <= n; l += kW) deinterleave_block(d0 + l, d1 + l, s + 2 * l);
+  if (l < n) deinterleave_block(d0 + n - kW, d1 + n - kW, s + 2 * (n - kW));
+}
+}  // namespace detail
+
+// Rows per parallel fill task (fill_phase_rows's per-call set-up is a few
+// divisions; a row is often a few hundred bytes).
+constexpr int64_t kFillRowsPerItem = 8;
+
 // Fills buffer rows [r0, r1) (a row = Lc[2] floats; rows of all channels
 // numbered consecutively) from x [planes, in0, in1, in2].
-inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, int64_t r0, int64_t r1) {
+ESM_NO_LIBCALL_LOOPS inline void fill_phase_rows(const float* x, const PhaseBuffer& b, float* buf, int64_t r0,
+                                                 int64_t r1) {
+  if (r0 >= r1) return;
   const int64_t L2 = b.Lc[2];
+  // Row r = ((((c * s0 + p0) * s1 + p1) * s2 + p2) * Lc0 + l0) * Lc1 + l1,
+  // decomposed once for r0 and then counted up (no divisions per row).
+  int64_t t = r0;
+  int64_t l1 = t % b.Lc[1];
+  t /= b.Lc[1];
+  int64_t l0 = t % b.Lc[0];
+  t /= b.Lc[0];
+  int64_t p2 = t % b.s[2];
+  t /= b.s[2];
+  int64_t p1 = t % b.s[1];
+  t /= b.s[1];
+  int64_t p0 = t % b.s[0];
+  int64_t c = t / b.s[0];
+  // Stride 2 along w: the p2 = 0 row also writes its p2 = 1 partner, so
+  // that the source row is read once and the split vectorises.
+  const bool pair = b.s[2] == 2;
+  int64_t lohi_p2 = -1, lo = 0, hi = 0;
   for (int64_t r = r0; r < r1; ++r) {
-    int64_t t = r;
-    const int64_t l1 = t % b.Lc[1];
-    t /= b.Lc[1];
-    const int64_t l0 = t % b.Lc[0];
-    t /= b.Lc[0];
-    const int64_t p2 = t % b.s[2];
-    t /= b.s[2];
-    const int64_t p1 = t % b.s[1];
-    t /= b.s[1];
-    const int64_t p0 = t % b.s[0];
-    const int64_t c = t / b.s[0];
-    // Stride 2 along w: the p2 = 0 row also writes its p2 = 1 partner, so
-    // that the source row is read once and the split vectorises.
-    const bool pair = b.s[2] == 2;
-    if (pair && p2 == 1) continue;
+    const int64_t cl1 = l1, cl0 = l0, cp2 = p2, cp1 = p1, cp0 = p0, cc = c;
+    if (++l1 == b.Lc[1]) {
+      l1 = 0;
+      if (++l0 == b.Lc[0]) {
+        l0 = 0;
+        if (++p2 == b.s[2]) {
+          p2 = 0;
+          if (++p1 == b.s[1]) {
+            p1 = 0;
+            if (++p0 == b.s[0]) {
+              p0 = 0;
+              ++c;
+            }
+          }
+        }
+      }
+    }
+    if (pair && cp2 == 1) continue;
     float* dst = buf + r * L2;
     float* dst1 = dst + b.Lc[0] * b.Lc[1] * L2;  // the partner (pair only)
-    const int64_t i0 = b.org[0] + l0 * b.s[0] + p0 - b.padl[0], i1 = b.org[1] + l1 * b.s[1] + p1 - b.padl[1];
+    const int64_t i0 = b.org[0] + cl0 * b.s[0] + cp0 - b.padl[0], i1 = b.org[1] + cl1 * b.s[1] + cp1 - b.padl[1];
     if (i0 < 0 || i0 >= b.in[0] || i1 < 0 || i1 >= b.in[1]) {
-      std::memset(dst, 0, sizeof(float) * static_cast<std::size_t>(L2));
-      if (pair) std::memset(dst1, 0, sizeof(float) * static_cast<std::size_t>(L2));
+      detail::zero_run(dst, L2);
+      if (pair) detail::zero_run(dst1, L2);
       continue;
     }
-    const float* src = x + ((c * b.in[0] + i0) * b.in[1] + i1) * b.in[2];
+    const float* src = x + ((cc * b.in[0] + i0) * b.in[1] + i1) * b.in[2];
     if (pair) {
       const int64_t W = b.in[2], pl = b.padl[2];
       // interior: both 2l - pl and 2l + 1 - pl inside [0, W)
-      int64_t lo = (pl + 1) / 2;
-      int64_t hi = W - 2 + pl >= 0 ? (W - 2 + pl) / 2 + 1 : 0;
-      lo = std::min(lo, L2);
-      hi = std::max(lo, std::min(hi, L2));
-      for (int64_t l = 0; l < lo; ++l) {
+      int64_t plo = (pl + 1) / 2;
+      int64_t phi = W - 2 + pl >= 0 ? (W - 2 + pl) / 2 + 1 : 0;
+      plo = std::min(plo, L2);
+      phi = std::max(plo, std::min(phi, L2));
+      for (int64_t l = 0; l < plo; ++l) {
         const int64_t j = 2 * l - pl;
         dst[l] = j >= 0 && j < W ? src[j] : 0.0f;
         dst1[l] = j + 1 >= 0 && j + 1 < W ? src[j + 1] : 0.0f;
       }
-      const float* s0 = src + (2 * lo - pl);
-      float* ESM_RESTRICT d0 = dst + lo;
-      float* ESM_RESTRICT d1 = dst1 + lo;
-      for (int64_t l = 0; l < hi - lo; ++l) {
-        d0[l] = s0[2 * l];
-        d1[l] = s0[2 * l + 1];
-      }
+      detail::deinterleave_run(dst + plo, dst1 + plo, src + (2 * plo - pl), phi - plo);
       // right border: the columns up to W, then zeros (a Winograd row's
       // padding up to a whole number of micro-kernel tiles is long)
-      int64_t l = hi;
+      int64_t l = phi;
       for (; l < L2 && 2 * l - pl < W; ++l) {
         const int64_t j = 2 * l - pl;
         dst[l] = j >= 0 ? src[j] : 0.0f;
         dst1[l] = j + 1 >= 0 && j + 1 < W ? src[j + 1] : 0.0f;
       }
       if (l < L2) {
-        std::memset(dst + l, 0, sizeof(float) * static_cast<std::size_t>(L2 - l));
-        std::memset(dst1 + l, 0, sizeof(float) * static_cast<std::size_t>(L2 - l));
+        detail::zero_run(dst + l, L2 - l);
+        detail::zero_run(dst1 + l, L2 - l);
       }
       continue;
     }
-    // valid l2: 0 <= l2*s2 + p2 - padl2 < in2
-    const int64_t off = p2 - b.padl[2];
-    int64_t lo = off >= 0 ? 0 : ceil_div(-off, b.s[2]);
-    int64_t hi = (b.in[2] - 1 - off) < 0 ? 0 : (b.in[2] - 1 - off) / b.s[2] + 1;
-    lo = std::min(lo, L2);
-    hi = std::max(lo, std::min(hi, L2));
-    if (lo > 0) std::memset(dst, 0, sizeof(float) * static_cast<std::size_t>(lo));
+    // valid l2: 0 <= l2*s2 + p2 - padl2 < in2 (computed again only when p2 changes)
+    const int64_t off = cp2 - b.padl[2];
+    if (cp2 != lohi_p2) {
+      lohi_p2 = cp2;
+      lo = off >= 0 ? 0 : ceil_div(-off, b.s[2]);
+      hi = (b.in[2] - 1 - off) < 0 ? 0 : (b.in[2] - 1 - off) / b.s[2] + 1;
+      lo = std::min(lo, L2);
+      hi = std::max(lo, std::min(hi, L2));
+    }
+    if (lo > 0) detail::zero_run(dst, lo);
     if (b.s[2] == 1) {
-      if (hi > lo) std::memcpy(dst + lo, src + lo + off, sizeof(float) * static_cast<std::size_t>(hi - lo));
+      if (hi > lo) detail::copy_run(dst + lo, src + lo + off, hi - lo);
     } else {
       const int64_t s2 = b.s[2];
       for (int64_t l = lo; l < hi; ++l) dst[l] = src[l * s2 + off];
     }
-    if (hi < L2) std::memset(dst + hi, 0, sizeof(float) * static_cast<std::size_t>(L2 - hi));
+    if (hi < L2) detail::zero_run(dst + hi, L2 - hi);
   }
 }
 
@@ -528,12 +602,13 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
                              act, y);
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t npack = o0 == 0 ? G * panels : 0;
-    run_gemm_conv(c, nfill + npack, [&](int64_t i) {
-      if (i < nfill) {
-        fill_phase_rows(x, b, buf, i, i + 1);
+    const int64_t nfill_items = ceil_div(nfill, kFillRowsPerItem);
+    run_gemm_conv(c, nfill_items + npack, [&](int64_t i) {
+      if (i < nfill_items) {
+        fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
         return;
       }
-      i -= nfill;
+      i -= nfill_items;
       const int64_t gg = i / panels;
       pack_panel(Ap + gg * gstride, cout_g, K, i % panels,
                  [&](int64_t m, int64_t k) { return w[(gg * cout_g + m) * K + k]; });
@@ -667,12 +742,13 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
         pack_off += G * a_group_stride;
       }
   const int64_t nfill = planes * b.rows_per_channel();
-  run_gemm_conv(c, nfill + static_cast<int64_t>(items.size()), [&](int64_t i) {
-    if (i < nfill) {
-      fill_phase_rows(x, b, buf, i, i + 1);
+  const int64_t nfill_items = ceil_div(nfill, kFillRowsPerItem);
+  run_gemm_conv(c, nfill_items + static_cast<int64_t>(items.size()), [&](int64_t i) {
+    if (i < nfill_items) {
+      fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
       return;
     }
-    const PackItem& it = items[static_cast<std::size_t>(i - nfill)];
+    const PackItem& it = items[static_cast<std::size_t>(i - nfill_items)];
     pack_panel(it.dst, cout_g, it.K, it.panel, [&](int64_t m, int64_t k) {
       const int64_t ci = k / it.T, t = k % it.T;
       return w[((it.g * cin_g + ci) * cout_g + m) * KK + it.widx[t]];
@@ -684,16 +760,114 @@ namespace detail {
 
 template <Activation A>
 ESM_ALWAYS_INLINE void dw_store(float* y, int64_t n, const vf& v) {
-  if (n >= kW) {
+  if (n >= kW)
     vstore(y, act_v<A>(v));
-  } else {
-    alignas(64) float t[kW];
-    vstore(t, act_v<A>(v));
-    for (int64_t i = 0; i < n; ++i) y[i] = t[i];
+  else
+    vstore_first(y, n, act_v<A>(v));
+}
+
+// act(a) into R rows of y (ldy apart), NV vectors each, the last vector's first nlast lanes.
+template <Activation A, int R, int NV>
+ESM_ALWAYS_INLINE void dw_store_tile(const vf (&a)[R][NV], float* y, int64_t ldy, int64_t nlast) {
+  for (int r = 0; r < R; ++r) {
+    for (int v = 0; v + 1 < NV; ++v) vstore(y + r * ldy + v * kW, act_v<A>(a[r][v]));
+    dw_store<A>(y + r * ldy + (NV - 1) * kW, nlast, a[r][NV - 1]);
+  }
+}
+
+// R output rows x NV vectors of one channel: R * NV accumulators, so that
+// enough FMAs are independent to fill both FMA pipes (4 accumulators left
+// them half idle on the FMA latency). Every output is still bias + the taps
+// in order, one FMA each: the same bits for any R and NV. The last vector of
+// each row stores its first `nlast` lanes.
+template <Activation A, int R, int NV>
+ESM_HOT_INLINE void dw_tile(const float* base, int64_t row, const int64_t* toff, const float* wt, int64_t ntap,
+                               const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+  vf a[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) a[r][v] = bias;
+  for (int64_t t = 0; t < ntap; ++t) {
+    const vf wv = vset(wt[t]);
+    const float* p = base + toff[t];
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) a[r][v] = vfma(wv, vload(p + r * row + v * kW), a[r][v]);
+  }
+  dw_store_tile<A, R, NV>(a, y, ldy, nlast);
+}
+
+template <Activation A, int R>
+ESM_ALWAYS_INLINE void dw_tile_nv(int64_t nv, const float* base, int64_t row, const int64_t* toff, const float* wt,
+                                  int64_t ntap, const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+  switch (nv) {
+    case 1: dw_tile<A, R, 1>(base, row, toff, wt, ntap, bias, y, ldy, nlast); break;
+    case 2: dw_tile<A, R, 2>(base, row, toff, wt, ntap, bias, y, ldy, nlast); break;
+    case 3: dw_tile<A, R, 3>(base, row, toff, wt, ntap, bias, y, ldy, nlast); break;
+    case 4: dw_tile<A, R, 4>(base, row, toff, wt, ntap, bias, y, ldy, nlast); break;
+    default: dw_tile<A, R, 5>(base, row, toff, wt, ntap, bias, y, ldy, nlast); break;
+  }
+}
+
+// Whether toff holds the taps of a K x K kernel, K 3 or 5, with stride S,
+// 1 or 2, and dilation 1 on a phase buffer whose rows are `row` floats:
+// toff[i * K + j] == (i % S) * P1 + (j % S) * P2 + (i / S) * row + j / S,
+// P1 and P2 the strides of the row and column phases. Those are the
+// MobileNet / EfficientNet depthwise convs, which dw_tile_k runs.
+inline bool dw_regular_taps(const int64_t* toff, int64_t ntap, int64_t row, int& K, int& S, int64_t& P1,
+                            int64_t& P2) {
+  K = ntap == 9 ? 3 : ntap == 25 ? 5 : 0;
+  if (K == 0) return false;
+  for (S = 1; S <= 2; ++S) {
+    P1 = S == 2 ? toff[K] : 0;  // tap (1, 0)
+    P2 = S == 2 ? toff[1] : 0;  // tap (0, 1)
+    bool ok = true;
+    for (int i = 0; i < K && ok; ++i)
+      for (int j = 0; j < K && ok; ++j)
+        ok = toff[i * K + j] == (i % S) * P1 + (j % S) * P2 + (i / S) * row + j / S;
+    if (ok) return true;
+  }
+  return false;
+}
+
+// dw_tile for a regular K x K, stride-S kernel (dw_regular_taps): the tap
+// offsets are compile-time multiples of row, P1 and P2, so that the input
+// vectors rows r and r + 1 share (tap rows i and i + S) are loaded once.
+// Same order of FMAs per output as dw_tile: the same bits.
+template <Activation A, int K, int S, int R, int NV>
+ESM_HOT_INLINE void dw_tile_k(const float* base, int64_t row, int64_t P1, int64_t P2, const float* wt,
+                                 const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+  vf a[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) a[r][v] = bias;
+  // Unrolled whole, or the shared loads are not seen as shared.
+#pragma GCC unroll 8
+  for (int i = 0; i < K; ++i)
+#pragma GCC unroll 8
+    for (int j = 0; j < K; ++j) {
+      const vf wv = vset(wt[i * K + j]);
+      const float* p = base + (i % S) * P1 + (j % S) * P2 + j / S;
+      for (int r = 0; r < R; ++r) {
+        const float* q = p + int64_t(i / S + r) * row;
+        for (int v = 0; v < NV; ++v) a[r][v] = vfma(wv, vload(q + v * kW), a[r][v]);
+      }
+    }
+  dw_store_tile<A, R, NV>(a, y, ldy, nlast);
+}
+
+template <Activation A, int K, int S, int R>
+ESM_ALWAYS_INLINE void dw_tile_k_nv(int64_t nv, const float* base, int64_t row, int64_t P1, int64_t P2,
+                                    const float* wt, const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+  switch (nv) {
+    case 1: dw_tile_k<A, K, S, R, 1>(base, row, P1, P2, wt, bias, y, ldy, nlast); break;
+    case 2: dw_tile_k<A, K, S, R, 2>(base, row, P1, P2, wt, bias, y, ldy, nlast); break;
+    case 3: dw_tile_k<A, K, S, R, 3>(base, row, P1, P2, wt, bias, y, ldy, nlast); break;
+    case 4: dw_tile_k<A, K, S, R, 4>(base, row, P1, P2, wt, bias, y, ldy, nlast); break;
+    default: dw_tile_k<A, K, S, R, 5>(base, row, P1, P2, wt, bias, y, ldy, nlast); break;
   }
 }
 
 // One channel: buf is its phase-split padded plane, toff the tap offsets.
+// Rows are taken two at a time, each cut into segments of at most 5 vectors
+// of as equal length as can be (a 78-wide row: one segment of 5).
 struct DwChannel {
   const float* buf;
   const int64_t* toff;
@@ -703,34 +877,62 @@ struct DwChannel {
   float* y;
   int64_t OH, OW, row;
 
-  template <Activation A>
-  void operator()() const {
-    const vf b = vset(bias);
-    for (int64_t oh = 0; oh < OH; ++oh) {
+  static constexpr int64_t kMaxNV = 5;
+
+  // Rows two at a time, each cut into segments of at most kMaxNV vectors
+  // of as equal length as can be (a 78-wide row: one segment of 5).
+  template <typename Tile>
+  ESM_ALWAYS_INLINE void for_tiles(Tile&& tile) const {
+    const int64_t nv_total = ceil_div(OW, int64_t(kW));
+    const int64_t nseg = ceil_div(nv_total, kMaxNV);
+    for (int64_t oh = 0; oh < OH;) {
+      const bool two = oh + 2 <= OH;
       const float* base = buf + oh * row;
       float* yr = y + oh * OW;
-      int64_t ow = 0;
-      for (; ow + 4 * kW <= OW; ow += 4 * kW) {
-        vf a0 = b, a1 = b, a2 = b, a3 = b;
-        for (int64_t t = 0; t < ntap; ++t) {
-          const vf wv = vset(wt[t]);
-          const float* p = base + toff[t] + ow;
-          a0 = vfma(wv, vload(p), a0);
-          a1 = vfma(wv, vload(p + kW), a1);
-          a2 = vfma(wv, vload(p + 2 * kW), a2);
-          a3 = vfma(wv, vload(p + 3 * kW), a3);
-        }
-        vstore(yr + ow, act_v<A>(a0));
-        vstore(yr + ow + kW, act_v<A>(a1));
-        vstore(yr + ow + 2 * kW, act_v<A>(a2));
-        vstore(yr + ow + 3 * kW, act_v<A>(a3));
+      int64_t v0 = 0;
+      for (int64_t sgi = 0; sgi < nseg; ++sgi) {
+        const int64_t nv = ceil_div(nv_total - v0, nseg - sgi);
+        const int64_t ow = v0 * kW;
+        const int64_t nlast = std::min(int64_t(kW), OW - (v0 + nv - 1) * kW);
+        tile(two, nv, base + ow, yr + ow, nlast);
+        v0 += nv;
       }
-      for (; ow < OW; ow += kW) {
-        vf a0 = b;
-        for (int64_t t = 0; t < ntap; ++t) a0 = vfma(vset(wt[t]), vload(base + toff[t] + ow), a0);
-        dw_store<A>(yr + ow, OW - ow, a0);
+      oh += two ? 2 : 1;
+    }
+  }
+
+  template <Activation A, int K, int S>
+  void run_regular(int64_t P1, int64_t P2) const {
+    const vf b = vset(bias);
+    for_tiles([&](bool two, int64_t nv, const float* base, float* yr, int64_t nlast) ESM_INLINE_LAMBDA {
+      if (two)
+        dw_tile_k_nv<A, K, S, 2>(nv, base, row, P1, P2, wt, b, yr, OW, nlast);
+      else
+        dw_tile_k_nv<A, K, S, 1>(nv, base, row, P1, P2, wt, b, yr, OW, nlast);
+    });
+  }
+
+  template <Activation A>
+  void operator()() const {
+    int K = 0, S = 0;
+    int64_t P1 = 0, P2 = 0;
+    // (GELU and sigmoid follow no depthwise conv in the networks: they take
+    // the generic loop, which keeps the instantiations down.)
+    if constexpr (A != Activation::GELU && A != Activation::Sigmoid) {
+      if (dw_regular_taps(toff, ntap, row, K, S, P1, P2)) {
+        if (K == 3 && S == 1) return run_regular<A, 3, 1>(P1, P2);
+        if (K == 3 && S == 2) return run_regular<A, 3, 2>(P1, P2);
+        if (K == 5 && S == 1) return run_regular<A, 5, 1>(P1, P2);
+        if (K == 5 && S == 2) return run_regular<A, 5, 2>(P1, P2);
       }
     }
+    const vf b = vset(bias);
+    for_tiles([&](bool two, int64_t nv, const float* base, float* yr, int64_t nlast) ESM_INLINE_LAMBDA {
+      if (two)
+        dw_tile_nv<A, 2>(nv, base, row, toff, wt, ntap, b, yr, OW, nlast);
+      else
+        dw_tile_nv<A, 1>(nv, base, row, toff, wt, ntap, b, yr, OW, nlast);
+    });
   }
 };
 
@@ -765,7 +967,8 @@ inline void conv_one_output_channel(const float* x, const float* w, const float*
 #if defined(_OPENMP)
 #pragma omp for schedule(static)
 #endif
-    for (int64_t i = 0; i < nfill; ++i) fill_phase_rows(x, b, buf, i, i + 1);
+    for (int64_t i = 0; i < ceil_div(nfill, kFillRowsPerItem); ++i)
+      fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
 #if defined(_OPENMP)
 #pragma omp for schedule(static) nowait  // the region's end is the barrier
 #endif

@@ -56,26 +56,37 @@
 #define ESM_INLINE_LAMBDA
 #define ESM_RESTRICT
 #endif
+// GCC turns copy and fill loops (even ones written with vector intrinsics)
+// into memcpy/memset calls; on rows of a few hundred bytes the call costs
+// more than the copy. Functions that copy many short rows opt out.
+#if defined(__GNUC__) && !defined(__clang__)
+#define ESM_NO_LIBCALL_LOOPS __attribute__((optimize("no-tree-loop-distribute-patterns")))
+#else
+#define ESM_NO_LIBCALL_LOOPS
+#endif
 
-// The transcendental activations (GELU, SiLU, sigmoid: ~40 vector operations
-// each) are forced inline like the rest, except under AddressSanitizer or
-// ThreadSanitizer, where they are out of line. A GEMM tile's epilogue
-// instantiates every activation on its 24 accumulators (with_activation),
-// and instrumented, those inlined copies made GCC 12's points-to analysis
-// explode: run_tile_packing alone, in a file of its own, took 411 CPU-seconds
-// to compile with -fsanitize=address,undefined and 808 with
-// -fsanitize=address (2-core Zen 5), which put a 5-file sanitizer build of the
-// tests past half an hour. Same operations in the same order either way, so
-// the same bits; only the call is added.
+// ESM_HOT_INLINE: forced inline like ESM_ALWAYS_INLINE, except under
+// AddressSanitizer or ThreadSanitizer, where the function stays out of line.
+// For the transcendental activations (GELU, SiLU, sigmoid: ~40 vector
+// operations each) and the depthwise tiles (up to 25 taps x 10 vectors).
+// A GEMM tile's epilogue instantiates every activation on its 24
+// accumulators (with_activation), and instrumented, those inlined copies made
+// GCC 12's points-to analysis explode: run_tile_packing alone, in a file of
+// its own, took 411 CPU-seconds to compile with -fsanitize=address,undefined
+// and 808 with -fsanitize=address (2-core Zen 5; 41 and 22 out of line),
+// which put a 5-file sanitizer build of the tests past half an hour. The
+// depthwise kernel inlined 220 tiles into 6 functions: 255 s for it alone
+// (116 s with its tiles out of line). Same operations in the same order
+// either way, so the same bits; only the calls are added.
 #if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
-#define ESM_ACT_INLINE inline __attribute__((noinline))
+#define ESM_HOT_INLINE inline __attribute__((noinline))
 #elif defined(__clang__) && defined(__has_feature)
 #if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
-#define ESM_ACT_INLINE inline __attribute__((noinline))
+#define ESM_HOT_INLINE inline __attribute__((noinline))
 #endif
 #endif
-#ifndef ESM_ACT_INLINE
-#define ESM_ACT_INLINE ESM_ALWAYS_INLINE
+#ifndef ESM_HOT_INLINE
+#define ESM_HOT_INLINE ESM_ALWAYS_INLINE
 #endif
 
 namespace esm {
@@ -111,9 +122,39 @@ ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) { return vf(ESM
 ESM_ALWAYS_INLINE vf vfnma(const vf& a, const vf& b, const vf& c) { return vf(ESM_VX(fnmadd_ps)(a, b, c)); }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) { return vf(ESM_VX(add_ps)(a, b)); }
 ESM_ALWAYS_INLINE vf vsub(const vf& a, const vf& b) { return vf(ESM_VX(sub_ps)(a, b)); }
+// p[0, n) = v's first n lanes, 0 <= n <= kW (a row's last, partial vector):
+// a masked store. (A copy through a stack array became `rep movs` per row.)
+// vload_first: p[0, n) in the first n lanes, zeros after (nothing past p + n is read).
+#if defined(__AVX512F__)
+ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
+  _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << n) - 1u), v);
+}
+ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) {
+  return vf(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1u), p));
+}
+#else
+ESM_ALWAYS_INLINE __m256i first_lanes_mask(int64_t n) {
+  const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  return _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int>(n)), lane);
+}
+ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
+  _mm256_maskstore_ps(p, first_lanes_mask(n), v);
+}
+ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) { return vf(_mm256_maskload_ps(p, first_lanes_mask(n))); }
+#endif
 #undef ESM_VX
 #undef ESM_VX_REG
 #else
+ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& v) {
+  alignas(64) float t[kW];
+  v.store_aligned(t);
+  for (int64_t i = 0; i < n; ++i) p[i] = t[i];
+}
+ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) {
+  alignas(64) float t[kW] = {};
+  for (int64_t i = 0; i < n; ++i) t[i] = p[i];
+  return vf::load_aligned(t);
+}
 ESM_ALWAYS_INLINE vf vload(const float* p) { return vf::load_unaligned(p); }
 ESM_ALWAYS_INLINE void vstore(float* p, const vf& v) { v.store_unaligned(p); }
 ESM_ALWAYS_INLINE vf vset(float s) { return vf(s); }
@@ -188,7 +229,7 @@ ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
   const vf r = vfnma(p * t, v_exp_small_neg(-(az * az)), vf(1.0f));  // 1 - p t e^(-z^2)
   return xsimd::select(z < vf(0.0f), -r, r);
 }
-ESM_ACT_INLINE vf v_gelu(const vf& x) {
+ESM_HOT_INLINE vf v_gelu(const vf& x) {
   return vf(0.5f) * x * (vf(1.0f) + v_erf(x * vf(0.70710678118654752f)));
 }
 // e^x for every x: NaN stays NaN, +inf above 88.7228 (e^x > FLT_MAX), 0
@@ -212,8 +253,8 @@ ESM_ALWAYS_INLINE vf v_exp(const vf& x) {
   const vf big = vf(std::numeric_limits<float>::infinity());
   return xsimd::select(x > vf(88.7228f), big, xsimd::select(x < vf(-87.3365f), vf(0.0f), e));
 }
-ESM_ACT_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
-ESM_ACT_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
+ESM_HOT_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
+ESM_HOT_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
 #else
 constexpr int kW = 4;
 struct vf {
