@@ -300,6 +300,14 @@ ESM_ALWAYS_INLINE vf vmin(const vf& a, const vf& b) {
   for (int i = 0; i < kW; ++i) r.v[i] = a.v[i] < b.v[i] ? a.v[i] : b.v[i];
   return r;
 }
+ESM_ALWAYS_INLINE void vstore_first(float* p, int64_t n, const vf& a) {
+  for (int64_t i = 0; i < n; ++i) p[i] = a.v[i];
+}
+ESM_ALWAYS_INLINE vf vload_first(const float* p, int64_t n) {
+  vf r;
+  for (int i = 0; i < kW; ++i) r.v[i] = i < n ? p[i] : 0.0f;
+  return r;
+}
 #define ESM_SIMD_SCALAR_ACT(fname, sfn)        \
   ESM_ALWAYS_INLINE vf fname(const vf& x) {    \
     vf r;                                      \
