@@ -23,6 +23,7 @@
 #endif
 
 #include <cstddef>
+#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -275,9 +276,18 @@ ESM_ALWAYS_INLINE vf vset(float s) {
   return r;
 }
 ESM_ALWAYS_INLINE vf vzero() { return vset(0.0f); }
+// One rounding, as the SIMD paths' FMA, wherever the target has the
+// instruction. Written a * b + c there, GCC contracted it to an FMA in some
+// inlined copies and not in others, so the GEMM's loop orders and thread
+// counts gave different bits (test_ops_fast, built without xsimd). Without
+// the instruction nothing can contract it: two roundings everywhere.
 ESM_ALWAYS_INLINE vf vfma(const vf& a, const vf& b, const vf& c) {
   vf r;
+#if defined(__FMA__) || defined(__ARM_FEATURE_FMA)
+  for (int i = 0; i < kW; ++i) r.v[i] = std::fma(a.v[i], b.v[i], c.v[i]);
+#else
   for (int i = 0; i < kW; ++i) r.v[i] = a.v[i] * b.v[i] + c.v[i];
+#endif
   return r;
 }
 ESM_ALWAYS_INLINE vf vadd(const vf& a, const vf& b) {
