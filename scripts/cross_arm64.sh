@@ -19,4 +19,4 @@ cmake -S . -B "$BUILD" -DCMAKE_TOOLCHAIN_FILE=cmake/aarch64-linux-gnu.cmake -DCM
 # and its tests carry the label `ops`; a file added to the group is run here too.
 cmake --build "$BUILD" -j "$(nproc)" --target tests_ops
 ctest --test-dir "$BUILD" --output-on-failure -j "$(nproc)" -L '^ops$' --no-tests=error
-echo "cross_arm64: AArch64 (NEON) build: the ops tests ($(ctest --test-dir "$BUILD" -N -L '^ops$' | grep -c 'Test #')) passed under qemu"
+echo "cross_arm64: AArch64 (NEON) build: the ops tests ($(ctest --test-dir "$BUILD" -N -L '^ops$' | grep -cE 'Test +#')) passed under qemu"
