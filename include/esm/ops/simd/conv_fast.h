@@ -782,7 +782,7 @@ ESM_ALWAYS_INLINE void dw_store_tile(const vf (&a)[R][NV], float* y, int64_t ldy
 // each row stores its first `nlast` lanes.
 template <Activation A, int R, int NV>
 ESM_HOT_INLINE void dw_tile(const float* base, int64_t row, const int64_t* toff, const float* wt, int64_t ntap,
-                               const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+                            const vf& bias, float* y, int64_t ldy, int64_t nlast) {
   vf a[R][NV];
   for (int r = 0; r < R; ++r)
     for (int v = 0; v < NV; ++v) a[r][v] = bias;
@@ -834,7 +834,7 @@ inline bool dw_regular_taps(const int64_t* toff, int64_t ntap, int64_t row, int&
 // Same order of FMAs per output as dw_tile: the same bits.
 template <Activation A, int K, int S, int R, int NV>
 ESM_HOT_INLINE void dw_tile_k(const float* base, int64_t row, int64_t P1, int64_t P2, const float* wt,
-                                 const vf& bias, float* y, int64_t ldy, int64_t nlast) {
+                              const vf& bias, float* y, int64_t ldy, int64_t nlast) {
   vf a[R][NV];
   for (int r = 0; r < R; ++r)
     for (int v = 0; v < NV; ++v) a[r][v] = bias;
@@ -866,8 +866,6 @@ ESM_ALWAYS_INLINE void dw_tile_k_nv(int64_t nv, const float* base, int64_t row, 
 }
 
 // One channel: buf is its phase-split padded plane, toff the tap offsets.
-// Rows are taken two at a time, each cut into segments of at most 5 vectors
-// of as equal length as can be (a 78-wide row: one segment of 5).
 struct DwChannel {
   const float* buf;
   const int64_t* toff;
