@@ -165,48 +165,49 @@ inline WinogradPlan winograd_plan(const ::esm::ops::detail::ConvGeom& g) {
   return p;
 }
 
-// Floats of U for winograd_pack_weights: the packed matrices, then room
-// for the unpacked transform it packs from.
-inline int64_t winograd_weight_floats(const WinogradPlan& p) {
-  return p.rot * 16 * p.ustride + 16 * p.cout * p.K;
-}
+// Floats of U for winograd_pack_weights: one packed matrix per (r, xi).
+inline int64_t winograd_weight_floats(const WinogradPlan& p) { return p.rot * 16 * p.ustride; }
 
 // U[r][xi] = (G g G^T)[xi] for every (co, kd, ci), packed as the
-// micro-kernel's A panels (pack_panel) over K = KD * Cin: K block s of
-// rotation r holds tap kd = (s - r) mod KD (see winograd_band3d). One
-// packed matrix per (r, xi), ustride floats apart.
+// micro-kernel's A panels (pack_panel's layout) over K = KD * Cin: K block
+// s of rotation r holds tap kd = (s - r) mod KD (see winograd_band3d), so
+// tap kd of rotation r lands in block s = (kd + r) mod KD. One packed
+// matrix per (r, xi), ustride floats apart. This fills the panels
+// [pn0, pn1) of every matrix (rows co of panel pn = co / kMR; rows past
+// Cout are zeros), so that threads can split the panels between them.
 // w: [Cout, Cin, KD, 3, 3].
-inline void winograd_pack_weights(const float* w, const WinogradPlan& p, float* U) {
-  // t[xi][co][kd * Cin + ci] first (after the packed matrices: see
-  // winograd_weight_floats), then packed. Gg = G g: [4][3]; (Gg) G^T: [4][4].
-  float* t = U + p.rot * 16 * p.ustride;
-  for (int64_t co = 0; co < p.cout; ++co)
-    for (int64_t ci = 0; ci < p.cin; ++ci)
-      for (int64_t kd = 0; kd < p.KD; ++kd) {
-        const float* k = w + ((co * p.cin + ci) * p.KD + kd) * 9;
-        float gg[4][3];
-        for (int j = 0; j < 3; ++j) {
-          const float k0 = k[0 * 3 + j], k1 = k[1 * 3 + j], k2 = k[2 * 3 + j];
-          gg[0][j] = k0;
-          gg[1][j] = 0.5f * (k0 + k1 + k2);
-          gg[2][j] = 0.5f * (k0 - k1 + k2);
-          gg[3][j] = k2;
+inline void winograd_pack_weights(const float* w, const WinogradPlan& p, float* U, int64_t pn0, int64_t pn1) {
+  // Gg = G g: [4][3]; (Gg) G^T: [4][4].
+  for (int64_t pn = pn0; pn < pn1; ++pn)
+    for (int64_t rr = 0; rr < kMR; ++rr) {
+      const int64_t co = pn * kMR + rr;
+      float* panel = U + pn * p.K * kMR + rr;  // + (r * 16 + xi) * ustride + k * kMR
+      for (int64_t ci = 0; ci < p.cin; ++ci)
+        for (int64_t kd = 0; kd < p.KD; ++kd) {
+          float u[16] = {};
+          if (co < p.cout) {
+            const float* k = w + ((co * p.cin + ci) * p.KD + kd) * 9;
+            float gg[4][3];
+            for (int j = 0; j < 3; ++j) {
+              const float k0 = k[0 * 3 + j], k1 = k[1 * 3 + j], k2 = k[2 * 3 + j];
+              gg[0][j] = k0;
+              gg[1][j] = 0.5f * (k0 + k1 + k2);
+              gg[2][j] = 0.5f * (k0 - k1 + k2);
+              gg[3][j] = k2;
+            }
+            for (int i = 0; i < 4; ++i) {
+              const float a0 = gg[i][0], a1 = gg[i][1], a2 = gg[i][2];
+              u[i * 4 + 0] = a0;
+              u[i * 4 + 1] = 0.5f * (a0 + a1 + a2);
+              u[i * 4 + 2] = 0.5f * (a0 - a1 + a2);
+              u[i * 4 + 3] = a2;
+            }
+          }
+          for (int64_t r = 0; r < p.rot; ++r) {
+            const int64_t k = ((kd + r) % p.KD) * p.cin + ci;
+            for (int xi = 0; xi < 16; ++xi) panel[(r * 16 + xi) * p.ustride + k * kMR] = u[xi];
+          }
         }
-        for (int i = 0; i < 4; ++i) {
-          const float a0 = gg[i][0], a1 = gg[i][1], a2 = gg[i][2];
-          const float u[4] = {a0, 0.5f * (a0 + a1 + a2), 0.5f * (a0 - a1 + a2), a2};
-          for (int j = 0; j < 4; ++j) t[((i * 4 + j) * p.cout + co) * p.K + kd * p.cin + ci] = u[j];
-        }
-    }
-  const int64_t panels = ceil_div(p.cout, kMR);
-  for (int64_t r = 0; r < p.rot; ++r)
-    for (int xi = 0; xi < 16; ++xi) {
-      const float* tx = t + int64_t(xi) * p.cout * p.K;
-      for (int64_t pn = 0; pn < panels; ++pn)
-        pack_panel(U + (r * 16 + xi) * p.ustride, p.cout, p.K, pn, [&](int64_t m, int64_t k) {
-          const int64_t kd = (k / p.cin - r + p.KD) % p.KD;
-          return tx[m * p.K + kd * p.cin + k % p.cin];
-        });
     }
 }
 
@@ -415,7 +416,7 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
   ESM_CHECK(winograd_supported(g));
   const detail::WinogradPlan p = detail::winograd_plan(g);
   float* U = ::esm::ops::simd::detail::scratch_weights().get(static_cast<std::size_t>(detail::winograd_weight_floats(p)));
-  detail::winograd_pack_weights(w, p, U);
+  const int64_t panels = ceil_div(p.cout, kMR);
   const int64_t in_img = p.cin * p.D * p.H * p.W, out_img = p.cout * p.OD * p.OH * p.OW;
   const auto band_fn = p.three_d ? detail::winograd_band3d : detail::winograd_band;
   // Bands of tile rows: about four per thread, so that the dynamic
@@ -424,6 +425,7 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
   const int64_t band = nt == 1 ? p.TY : std::max<int64_t>(2, ceil_div(p.TY, 4 * int64_t(nt)));
   const int64_t nbands = ceil_div(p.TY, band), tasks = g.n * nbands;
   if (nt == 1) {
+    detail::winograd_pack_weights(w, p, U, 0, panels);
     for (int64_t t = 0; t < tasks; ++t) {
       const int64_t n = t / nbands, ty0 = (t % nbands) * band;
       band_fn(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
@@ -439,6 +441,13 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
     // schedule then gives it (none, maybe), so that a repeated call
     // allocates on no thread.
     err.run([&] { detail::winograd_scratch().get(static_cast<std::size_t>(detail::winograd_scratch_floats(p))); });
+    // The weight panels, split between the threads (the packing of a wide
+    // layer at 1/16 took as long as its GEMM on one thread); the loop's
+    // barrier makes U whole before any band reads it.
+#if defined(_OPENMP)
+#pragma omp for schedule(static)
+#endif
+    for (int64_t pn = 0; pn < panels; ++pn) detail::winograd_pack_weights(w, p, U, pn, pn + 1);
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
