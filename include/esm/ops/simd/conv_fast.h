@@ -748,11 +748,19 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
       fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
       return;
     }
+    // pack_panel's layout, A[m][ci * T + t] = w[g*cin_g + ci][m][widx[t]],
+    // walked in (ci, t) order: no division per element, and each (ci, panel)
+    // reads one run of kMR * KK weights.
     const PackItem& it = items[static_cast<std::size_t>(i - nfill_items)];
-    pack_panel(it.dst, cout_g, it.K, it.panel, [&](int64_t m, int64_t k) {
-      const int64_t ci = k / it.T, t = k % it.T;
-      return w[((it.g * cin_g + ci) * cout_g + m) * KK + it.widx[t]];
-    });
+    float* o = it.dst + it.panel * it.K * kMR;
+    for (int64_t ci = 0; ci < cin_g; ++ci) {
+      const float* wc = w + (it.g * cin_g + ci) * cout_g * KK;
+      for (int64_t t = 0; t < it.T; ++t, o += kMR)
+        for (int r = 0; r < kMR; ++r) {
+          const int64_t m = it.panel * kMR + r;
+          o[r] = m < cout_g ? wc[m * KK + it.widx[t]] : 0.0f;
+        }
+    }
   });
 }
 
