@@ -13,8 +13,10 @@
 //   bench-layers --precision bf16 each layer in float32 and in bfloat16 (ops::Precision::BF16:
 //                                 AMX or AVX512-BF16, whichever this CPU has), with the
 //                                 bf16 kernel's peak measured in the same run by a
-//                                 register-only tile / dot-product loop on every thread;
-//                                 with --model: the network in bf16
+//                                 register-only tile / dot-product loop on every thread
+//                                 (the kernel forced on every eligible layer; column
+//                                 "auto": the path the automatic choice takes there);
+//                                 with --model: the network in bf16 (automatic choice)
 //
 // Shapes are per image at batch 1 (the network runs both images through the
 // backbone, stems and matching head; those layers count twice per frame).
@@ -476,9 +478,12 @@ int main(int argc, char** argv) {
   }
   if (prec == ops::Precision::BF16) {
     // bf16 table: every layer in float32 and in bf16, same inputs, interleaved.
-    std::printf("%-38s %-4s %-12s %7s %9s %9s %9s %7s %6s %9s %7s\n", "layer", "var", "bf16 path", "GFLOP", "bf16_med",
-                "bf16_min", "fp32_min", "TF/s", "%amx", "fp32GF/s", "speedup");
-    double sf = 0, s16 = 0, s32 = 0;
+    // The bf16 kernel is forced (ScopedBf16Kernel) so that every eligible
+    // layer is timed on it; "auto" is the path the automatic choice takes
+    // (ops::bf16_kernel_for), and the auto sum adds the time of that path.
+    std::printf("%-38s %-4s %-12s %-12s %7s %9s %9s %9s %7s %6s %9s %7s\n", "layer", "var", "bf16 path", "auto",
+                "GFLOP", "bf16_med", "bf16_min", "fp32_min", "TF/s", "%amx", "fp32GF/s", "speedup");
+    double sf = 0, s16 = 0, s32 = 0, sauto = 0;
     for (const Layer& L : esmstereo_layers()) {
       if (!filter.empty() && L.name.find(filter) == std::string::npos) continue;
       Prepared P = prepare(L);
@@ -489,28 +494,38 @@ int main(int argc, char** argv) {
                                                    : ops::ConvOp::Conv2d;
       const int r = gflop > 5.0 ? std::max(3, reps / 2) : reps;
       Stats b16, f32;
-      ops::ConvPath path;
+      ops::ConvPath path, auto_path, fp32_path;
       {
         ops::ScopedPrecision sp(ops::Precision::FP32);
         P.run();
+        fp32_path = ops::last_conv_path(op);
         f32 = time_runs(P.run, r);
       }
       {
         ops::ScopedPrecision sp(ops::Precision::BF16);
         P.run();
+        auto_path = ops::last_conv_path(op);
+      }
+      {
+        ops::ScopedPrecision sp(ops::Precision::BF16);
+        ops::ScopedBf16Kernel kern(bk);
+        P.run();
         path = ops::last_conv_path(op);
         b16 = time_runs(P.run, r);
       }
       sf += gflop, s16 += b16.mn, s32 += f32.mn;
-      std::printf("%-38s %-4s %-12s %7.3f %9.0f %9.0f %9.0f %7.3f %5.0f%% %9.1f %6.2fx\n", L.name.c_str(), L.variants,
-                  ops::conv_path_name(path), gflop, b16.med * 1e6, b16.mn * 1e6, f32.mn * 1e6, gflop / b16.mn * 1e-3,
-                  bpeak > 0 ? 100.0 * gflop / b16.mn / bpeak : 0.0, gflop / f32.mn, f32.mn / b16.mn);
+      sauto += auto_path == path ? b16.mn : auto_path == fp32_path ? f32.mn : 0.0;
+      std::printf("%-38s %-4s %-12s %-12s %7.3f %9.0f %9.0f %9.0f %7.3f %5.0f%% %9.1f %6.2fx\n", L.name.c_str(),
+                  L.variants, ops::conv_path_name(path), ops::conv_path_name(auto_path), gflop, b16.med * 1e6,
+                  b16.mn * 1e6, f32.mn * 1e6, gflop / b16.mn * 1e-3, bpeak > 0 ? 100.0 * gflop / b16.mn / bpeak : 0.0,
+                  gflop / f32.mn, f32.mn / b16.mn);
       std::fflush(stdout);
     }
     if (s16 > 0)
       std::printf("all listed layers: %.2f GFLOP, best sums bf16 %.1f ms (%.3f TFLOP/s, %.1f%% of the bf16 peak), "
-                  "fp32 %.1f ms; speedup %.2fx\n",
-                  sf, s16 * 1e3, sf / s16 * 1e-3, bpeak > 0 ? 100.0 * sf / s16 / bpeak : 0.0, s32 * 1e3, s32 / s16);
+                  "fp32 %.1f ms; speedup %.2fx; the automatic choice %.1f ms (%.2fx of fp32's speed)\n",
+                  sf, s16 * 1e3, sf / s16 * 1e-3, bpeak > 0 ? 100.0 * sf / s16 / bpeak : 0.0, s32 * 1e3, s32 / s16,
+                  sauto * 1e3, sauto > 0 ? s32 / sauto : 0.0);
     return 0;
   }
   std::printf("%-38s %-4s %-16s %7s %9s %9s %9s %7s %7s %6s %9s %7s\n", "layer", "var", "path", "GFLOP", "med_us",

@@ -363,7 +363,9 @@ TEST_CASE("bf16: prepacked weights (the model's path) equal per-call packing") {
     p.pad_h = p.pad_w = c.pad;
     p.act = c.act;
     Tensor y = Tensor::zeros(a.shape());
-    ops::detail::conv2d_dispatch(P.x, P.w, &P.b, y, p, W.get());
+    const ops::Bf16WeightCache cache(W);
+    ops::detail::conv2d_dispatch(P.x, P.w, &P.b, y, p, &cache);
+    CHECK(cache.packed() == W.get());  // used as given, not packed again
     CHECK(same_bits(a, y));
   }
 }
@@ -377,26 +379,93 @@ TEST_CASE("bf16: model level (synthetic S-gwc): fp32 unchanged, bf16 close") {
   const Tensor l = random_tensor(Shape{1, 3, 64, 128}, 7), r = random_tensor(Shape{1, 3, 64, 128}, 8);
   const Tensor a = m.infer_tensor(l, r);
   m.set_precision(Precision::BF16);
-  const Tensor b = m.infer_tensor(l, r);
+  const Tensor b = m.infer_tensor(l, r);  // the automatic choice of kernel per conv
+  Tensor b_forced;
+  {
+    // The best kernel on every eligible conv (without AMX the automatic
+    // choice leaves most convs in float32).
+    ops::ScopedBf16Kernel kern(simd::best_bf16_kernel());
+    b_forced = m.infer_tensor(l, r);
+  }
   m.set_precision(Precision::FP32);
   const Tensor a2 = m.infer_tensor(l, r);
   CHECK(same_bits(a, a2));  // a bf16 run leaves the float32 results untouched
   if (simd::best_bf16_kernel() == Bf16Kernel::None) {
     CHECK(same_bits(a, b));
+    CHECK(same_bits(a, b_forced));
     MESSAGE("no bf16 kernel on this machine: Precision::BF16 ran float32");
     return;
   }
   // Synthetic weights give large, meaningless disparities (hundreds of px);
   // bf16 must stay within 1% of the output range on average.
-  const float* pa = a.data<float>();
-  const float* pb = b.data<float>();
-  double lo = 1e30, hi = -1e30, sum = 0;
-  for (int64_t i = 0; i < a.numel(); ++i) {
-    lo = std::min(lo, double(pa[i])), hi = std::max(hi, double(pa[i]));
-    sum += std::fabs(double(pa[i]) - double(pb[i]));
+  for (const Tensor* t : {&b, static_cast<const Tensor*>(&b_forced)}) {
+    const float* pa = a.data<float>();
+    const float* pb = t->data<float>();
+    double lo = 1e30, hi = -1e30, sum = 0;
+    for (int64_t i = 0; i < a.numel(); ++i) {
+      lo = std::min(lo, double(pa[i])), hi = std::max(hi, double(pa[i]));
+      sum += std::fabs(double(pa[i]) - double(pb[i]));
+    }
+    const double mean = sum / double(a.numel());
+    const std::string how = t == &b ? "automatic" : "forced";
+    MESSAGE("synthetic S-gwc 64x128 (" << how << " kernel): output range " << lo << " .. " << hi
+                                       << ", mean |bf16 - fp32| " << mean);
+    CHECK(std::isfinite(mean));
+    CHECK(mean <= 0.01 * (hi - lo) + 1e-3);
   }
-  const double mean = sum / double(a.numel());
-  MESSAGE("synthetic S-gwc 64x128: output range " << lo << " .. " << hi << ", mean |bf16 - fp32| " << mean);
-  CHECK(std::isfinite(mean));
-  CHECK(mean <= 0.01 * (hi - lo) + 1e-3);
+}
+
+TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
+  const Bf16Kernel best = simd::best_bf16_kernel();
+  MESSAGE("best bf16 kernel here: " << std::string(simd::bf16_kernel_name(best)));
+  ops::detail::ConvGeom g2;  // 2-d 3x3, 32 -> 32
+  g2.n = 1, g2.cin = 32, g2.cout = 32, g2.k[1] = g2.k[2] = 3;
+  ops::detail::ConvGeom g3 = g2;  // 3-d 3x3x3
+  g3.k[0] = 3;
+  ops::detail::ConvGeom g3w = g3;  // 3-d, 64 input channels
+  g3w.cin = ops::kBf16MinAvx512Cin3d;
+  ops::detail::ConvGeom pw = g2;  // 1x1, 256 -> 64
+  pw.cin = 256, pw.cout = 64, pw.k[1] = pw.k[2] = 1;
+  struct Want {
+    ConvOp op;
+    ConvPath fp32;
+    const ops::detail::ConvGeom* g;
+    bool on_avx512;  // chosen automatically when AVX512-BF16 is the best kernel
+  };
+  const Want wants[] = {
+      {ConvOp::Conv2d, ConvPath::Gemm, &g2, true},       {ConvOp::Conv2d, ConvPath::Winograd, &g2, false},
+      {ConvOp::Conv2d, ConvPath::Pointwise, &pw, false}, {ConvOp::Conv3d, ConvPath::Gemm, &g3, false},
+      {ConvOp::Conv3d, ConvPath::Gemm, &g3w, true},      {ConvOp::Conv3d, ConvPath::Winograd, &g3w, false},
+  };
+  for (const Want& w : wants) {
+    CAPTURE(ops::conv_path_name(w.fp32));
+    CAPTURE(w.g->cin);
+    const Bf16Kernel want = best == Bf16Kernel::Avx512Bf16 && !w.on_avx512 ? Bf16Kernel::None : best;
+    CHECK(ops::bf16_kernel_for(w.op, w.fp32, *w.g) == want);
+    for (Bf16Kernel forced : {Bf16Kernel::None, Bf16Kernel::Avx512Bf16, Bf16Kernel::Amx}) {
+      ops::ScopedBf16Kernel kern(forced);  // a forced kernel runs every eligible conv
+      CHECK(ops::bf16_kernel_for(w.op, w.fp32, *w.g) == forced);
+    }
+  }
+  {
+    ops::ScopedPrecision prec(Precision::BF16);
+    CHECK(ops::bf16_pointwise_runs(256, 64) == (best == Bf16Kernel::Amx));
+    CHECK_FALSE(ops::bf16_pointwise_runs(64, 256));  // Cin < kBf16MinPointwiseCin
+  }
+  CHECK_FALSE(ops::bf16_pointwise_runs(256, 64));  // FP32
+  // Through the dispatcher: a conv that float32 runs by Winograd stays there
+  // (same bits as FP32) unless AMX is present.
+  Case c;
+  c.name = "3x3 32->32 40x40", c.cin = 32, c.cout = 32, c.in = {40, 40};
+  const Prepared P = prepare(c);
+  const Tensor y32 = run(c, P.x, P.w, P.b);
+  REQUIRE(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Winograd);
+  ops::ScopedPrecision prec(Precision::BF16);
+  const Tensor y16 = run(c, P.x, P.w, P.b);
+  if (best == Bf16Kernel::Amx) {
+    CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Bf16Amx);
+  } else {
+    CHECK(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Winograd);
+    CHECK(same_bits(y16, y32));
+  }
 }

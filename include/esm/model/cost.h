@@ -108,7 +108,7 @@ class CostStem {
       }
       if (a5.defined()) multiply_slices(in, a5, d0 - 1, D);
       Tensor y = n == D ? out : ctx.alloc_uninit(Shape{N, cout, n, H, W});
-      ops::detail::conv3d_dispatch(in, stem_.weight, &stem_.bias, y, p, stem_.bf16_weights());
+      ops::detail::conv3d_dispatch(in, stem_.weight, &stem_.bias, y, p, &stem_.bf16_cache);
       if (n != D)  // y [N, cout, n, H, W] -> out[:, :, d0 : d0 + n]
         for (int64_t i = 0; i < N * cout; ++i)
           std::memcpy(out.data<float>() + (i * D + d0) * HW, y.data<float>() + i * n * HW,

@@ -114,36 +114,19 @@ struct ConvLayer {
     return tr ? weight.dim(1) * geom.groups : weight.dim(0);
   }
 
-  // The weights in bf16, packed for the bf16 kernels (ops/simd/bf16_conv.h):
-  // made on the first run under Precision::BF16 of a conv that can use them
-  // (conv2d/conv3d, groups 1, enough channels), then reused; copies of the
-  // layer share them. Not made at all while the precision is FP32. Safe
-  // when two threads run the layer at once (the paired feature branches
-  // share the backbone): the pointer is read and published atomically, and
-  // a thread that loses the race drops its own packing.
-  mutable std::shared_ptr<const ops::simd::Bf16Weights> bf16_packed;
-  const ops::simd::Bf16Weights* bf16_weights() const {
-    if (ops::precision() != ops::Precision::BF16) return nullptr;
-    if ((kind != ConvKind::Conv2d && kind != ConvKind::Conv3d) || geom.groups != 1) return nullptr;
-    const int64_t cout = weight.dim(0), cin = weight.dim(1), taps = weight.numel() / (cout * cin);
-    if (!ops::bf16_conv_worthwhile(cin, cout, taps)) return nullptr;
-    std::shared_ptr<const ops::simd::Bf16Weights> have = std::atomic_load(&bf16_packed);
-    if (!have) {
-      std::shared_ptr<const ops::simd::Bf16Weights> fresh =
-          ops::simd::pack_bf16_weights(weight.data<float>(), cout, cin, taps);
-      // On failure `have` becomes the other thread's packing.
-      if (std::atomic_compare_exchange_strong(&bf16_packed, &have, fresh)) have = fresh;
-    }
-    return have.get();  // stays valid: bf16_packed keeps it and is never reset
-  }
+  // The weights in bf16, packed for the bf16 kernels (ops/simd/bf16_conv.h)
+  // on the first run of this conv on one of them, then reused; copies of the
+  // layer share them. Not made while the precision is FP32, nor for a conv
+  // that stays float32 under BF16 (ops::bf16_kernel_for).
+  ops::Bf16WeightCache bf16_cache;
 
   // y = act(conv(x) + bias), y preallocated with the output shape. Under
   // ops::Precision::BF16 the dense convs run in bfloat16 (ops/dispatch.h).
   void run(const Tensor& x, Tensor& y) const {
     switch (kind) {
-      case ConvKind::Conv2d: ops::detail::conv2d_dispatch(x, weight, &bias, y, p2(), bf16_weights()); break;
+      case ConvKind::Conv2d: ops::detail::conv2d_dispatch(x, weight, &bias, y, p2(), &bf16_cache); break;
       case ConvKind::ConvTranspose2d: ops::conv_transpose2d(x, weight, &bias, y, pt2()); break;
-      case ConvKind::Conv3d: ops::detail::conv3d_dispatch(x, weight, &bias, y, p3(), bf16_weights()); break;
+      case ConvKind::Conv3d: ops::detail::conv3d_dispatch(x, weight, &bias, y, p3(), &bf16_cache); break;
       case ConvKind::ConvTranspose3d: ops::conv_transpose3d(x, weight, &bias, y, pt3()); break;
     }
   }

@@ -40,7 +40,8 @@
 //                     kBf16MinPointwiseCin; bf16_conv_worthwhile), run in bfloat16
 //                     (x and w rounded to bf16, float32 accumulation, float32 bias, activation
 //                     and output; simd/bf16_conv.h) on the best kernel this machine has:
-//                     AMX tiles (Bf16Amx), else AVX512-BF16 (Bf16Avx512), else float32 as with
+//                     AMX tiles (Bf16Amx), else AVX512-BF16 (Bf16Avx512: only on the convs
+//                     where it beats float32, bf16_kernel_for), else float32 as with
 //                     FP32 (the fallback). Depthwise and transposed convs, small convs and
 //                     every non-conv op (cost volumes, regression, ...) stay float32.
 //                     PathPolicy::ForceReference wins over BF16 (the reference is float32).
@@ -101,6 +102,9 @@ constexpr int64_t kBf16MinChannels = 8;
 // bf16: 0.2-1.1x below 128 input channels, 1.1-1.6x from 144 up; kernels
 // > 1 tap: 1.4-8x).
 constexpr int64_t kBf16MinPointwiseCin = 128;
+// 3-d convs run on AVX512-BF16 (chosen automatically) only from this many
+// input channels (bf16_kernel_for).
+constexpr int64_t kBf16MinAvx512Cin3d = 64;
 // Whether bf16 pays for a groups-1 forward conv of this size (taps = kd*kh*kw).
 inline bool bf16_conv_worthwhile(int64_t cin, int64_t cout, int64_t taps) {
   return cin >= kBf16MinChannels && cout >= kBf16MinChannels && (taps > 1 || cin >= kBf16MinPointwiseCin);
@@ -372,6 +376,73 @@ inline bool bf16_conv_eligible(ConvOp op, const detail::ConvGeom& g) {
   return g.groups == 1 && bf16_conv_worthwhile(g.cin, g.cout, g.k[0] * g.k[1] * g.k[2]);  // never depthwise
 }
 
+// A conv's weights packed for the bf16 kernels (simd::pack_bf16_weights), made
+// the first time a bf16 kernel runs the conv and then reused, so that a conv
+// that stays float32 never packs any. Copies share the packing. Safe when two
+// threads run the conv at once (the paired feature branches share the
+// backbone): the pointer is read and published atomically, and a thread that
+// loses the race drops its own packing.
+class Bf16WeightCache {
+ public:
+  Bf16WeightCache() = default;
+  // Starts from weights packed elsewhere (tests).
+  explicit Bf16WeightCache(std::shared_ptr<const simd::Bf16Weights> packed) : packed_(std::move(packed)) {}
+  // w: [cout, cin, taps...] float32, the conv's weights.
+  const simd::Bf16Weights* get(const float* w, int64_t cout, int64_t cin, int64_t taps) const {
+    std::shared_ptr<const simd::Bf16Weights> have = std::atomic_load(&packed_);
+    if (!have || have->cout != cout || have->cin != cin || have->taps != taps) {
+      std::shared_ptr<const simd::Bf16Weights> fresh = simd::pack_bf16_weights(w, cout, cin, taps);
+      std::shared_ptr<const simd::Bf16Weights> expected = have;
+      // On failure `have` becomes the other thread's packing, if it fits.
+      if (std::atomic_compare_exchange_strong(&packed_, &expected, fresh) || expected->cout != cout ||
+          expected->cin != cin || expected->taps != taps)
+        have = fresh;
+      else
+        have = expected;
+    }
+    return have.get();  // stays valid: packed_ keeps it until a different shape replaces it
+  }
+  // The packing, or nullptr before the first bf16 run.
+  const simd::Bf16Weights* packed() const { return std::atomic_load(&packed_).get(); }
+
+ private:
+  mutable std::shared_ptr<const simd::Bf16Weights> packed_;
+};
+
+// The bf16 kernel an eligible conv (bf16_conv_eligible) runs on under Precision::BF16, whose
+// float32 fast path would be `fp32_path`; None: it stays float32. A kernel forced with
+// ScopedBf16Kernel runs every eligible conv (tests reach it that way). Chosen automatically:
+//   - AMX wherever eligible (its tiles peaked at ~14x the FMA rate, bench/RESULTS.md);
+//   - AVX512-BF16 only where it measured faster than float32 (bench-layers --precision
+//     bf16, 2 threads, Zen 5, 2026-12-24; its register-only peak is 1.47x the FMA peak,
+//     0.85 vs 0.58 TFLOP/s): not for a conv float32 runs by Winograd (F(2x2, 3x3) saves
+//     2.25x the multiplies; bf16 took 0.40-1.33x of the time, 0.78x summed), not for 1x1
+//     convs (0.67-1.18x, and a bf16 1x1 conv unfuses its inverted residual block), and for
+//     3-d convs only from 64 input channels (8->24 s2: 0.52x, 24->40 s2: 0.89x, 72->72:
+//     1.19x). What is left there: the 2-d 3x3 stride-2 convs (32->48 s2: 1.33x) and the
+//     small-grid 3x3 ones. Summed over bench-layers' layers this choice ran as fast as
+//     float32 (1.01x), where bf16 on every eligible layer took 1.30x longer; a per-layer
+//     best of the two would have saved 2% more.
+inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const detail::ConvGeom& g) {
+  if (detail::thread_bf16_kernel_override() >= 0) return bf16_kernel();
+  const simd::Bf16Kernel k = simd::best_bf16_kernel();
+  if (k != simd::Bf16Kernel::Avx512Bf16) return k;
+  const int64_t taps = g.k[0] * g.k[1] * g.k[2];
+  if (fp32_path == ConvPath::Winograd || fp32_path == ConvPath::Pointwise || taps == 1) return simd::Bf16Kernel::None;
+  const bool three_d = op == ConvOp::Conv3d && g.k[0] > 1;
+  if (three_d && g.cin < kBf16MinAvx512Cin3d) return simd::Bf16Kernel::None;
+  return k;
+}
+
+// Whether a groups-1 1x1 conv2d with these channels runs in bf16 under
+// Precision::BF16 (the fused inverted residual blocks stay fused otherwise).
+inline bool bf16_pointwise_runs(int64_t cin, int64_t cout) {
+  if (precision() != Precision::BF16 || !bf16_conv_worthwhile(cin, cout, 1)) return false;
+  detail::ConvGeom g;
+  g.cin = cin, g.cout = cout;
+  return bf16_kernel_for(ConvOp::Conv2d, ConvPath::Pointwise, g) != simd::Bf16Kernel::None;
+}
+
 inline ConvPath last_conv_path(ConvOp op) { return detail::thread_last_paths()[int(op)]; }
 inline uint64_t conv_path_count(ConvOp op, ConvPath p) {
   return detail::dispatch_state().counts[int(op)][int(p)].load();
@@ -435,16 +506,16 @@ inline void run_fast_conv(ConvPath path, const float* x, const float* w, const f
 }
 
 // Shared tail of the four dispatchers: geometry validated, y checked.
-// `bf16w`: the conv's weights pre-packed for the bf16 kernels (nullptr: packed
-// here when a BF16 call needs them).
+// `bf16w`: where the conv keeps its weights packed for the bf16 kernels
+// (nullptr: packed for this call only, when it runs in bf16).
 template <typename RefFn>
 inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y,
                           const ConvGeom& g, Activation act, const int* out_pad, RefFn&& ref,
-                          const simd::Bf16Weights* bf16w = nullptr) {
+                          const Bf16WeightCache* bf16w = nullptr) {
   ConvPath path = select_conv_path(op, g, path_policy());
   simd::Bf16Kernel kern = simd::Bf16Kernel::None;
   if (path != ConvPath::Reference && precision() == Precision::BF16 && bf16_conv_eligible(op, g)) {
-    kern = bf16_kernel();
+    kern = bf16_kernel_for(op, path, g);
     ESM_REQUIRE(simd::bf16_kernel_available(kern), ErrorCode::Unsupported, conv_op_name(op), ": bf16 kernel ",
                 simd::bf16_kernel_name(kern), " forced, but this machine lacks it (CPU features: ",
                 simd::cpu_features().str(), ")");
@@ -458,13 +529,10 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
     ref();
   } else if (path == ConvPath::Bf16Amx || path == ConvPath::Bf16Avx512) {
     if (y.numel() > 0) {
-      std::shared_ptr<simd::Bf16Weights> local;
       const int64_t taps = g.k[0] * g.k[1] * g.k[2];
-      if (!bf16w || bf16w->cout != g.cout || bf16w->cin != g.cin || bf16w->taps != taps) {
-        local = simd::pack_bf16_weights(w.data<float>(), g.cout, g.cin, taps);
-        bf16w = local.get();
-      }
-      simd::conv_forward_bf16(x.data<float>(), *bf16w, bias ? bias->data<float>() : nullptr, y.data<float>(), g, act,
+      const Bf16WeightCache local;
+      const simd::Bf16Weights* packed = (bf16w ? *bf16w : local).get(w.data<float>(), g.cout, g.cin, taps);
+      simd::conv_forward_bf16(x.data<float>(), *packed, bias ? bias->data<float>() : nullptr, y.data<float>(), g, act,
                               kern);
     }
   } else if (y.numel() > 0) {
@@ -496,7 +564,7 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
 }
 
 inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p,
-                            const simd::Bf16Weights* bf16w) {
+                            const Bf16WeightCache* bf16w) {
   const char* op = "conv2d";
   require_f32(x, 4, op, "x");
   require_f32(w, 4, op, "weight");
@@ -539,7 +607,7 @@ inline void conv_transpose2d_dispatch(const Tensor& x, const Tensor& w, const Te
 }
 
 inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p,
-                            const simd::Bf16Weights* bf16w) {
+                            const Bf16WeightCache* bf16w) {
   const char* op = "conv3d";
   require_f32(x, 5, op, "x");
   require_f32(w, 5, op, "weight");
