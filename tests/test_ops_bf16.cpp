@@ -469,3 +469,28 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
     CHECK(same_bits(y16, y32));
   }
 }
+
+TEST_CASE("bf16: Bf16WeightCache packs once and keeps its packing") {
+  const Tensor w = random_tensor(Shape{16, 32, 3, 3}, 3), w2 = random_tensor(Shape{8, 16, 3, 3}, 4);
+  auto same_packing = [](const simd::Bf16Weights& a, const simd::Bf16Weights& b) {
+    return a.cout == b.cout && a.cin == b.cin && a.taps == b.taps && a.data.size() == b.data.size() &&
+           std::memcmp(a.data.data(), b.data.data(), a.data.size() * sizeof(uint16_t)) == 0;
+  };
+  const ops::Bf16WeightCache cache;
+  CHECK(cache.packed() == nullptr);
+  std::shared_ptr<const simd::Bf16Weights> k1, k2, k3;
+  const simd::Bf16Weights* p1 = cache.get(w.data<float>(), 16, 32, 9, k1);
+  CHECK(cache.packed() == p1);
+  CHECK(same_packing(*p1, *simd::pack_bf16_weights(w.data<float>(), 16, 32, 9)));
+  CHECK(cache.get(w.data<float>(), 16, 32, 9, k2) == p1);  // reused, not packed again
+  // Another shape through the same cache: a packing of its own, held by
+  // `keep`; the cached one stays (pointers to it stay valid).
+  const simd::Bf16Weights* p3 = cache.get(w2.data<float>(), 8, 16, 9, k3);
+  CHECK(p3 != p1);
+  CHECK(k3.get() == p3);
+  CHECK(same_packing(*p3, *simd::pack_bf16_weights(w2.data<float>(), 8, 16, 9)));
+  CHECK(cache.packed() == p1);
+  // Copies share the packing.
+  const ops::Bf16WeightCache copy = cache;
+  CHECK(copy.packed() == p1);
+}

@@ -380,27 +380,32 @@ inline bool bf16_conv_eligible(ConvOp op, const detail::ConvGeom& g) {
 // the first time a bf16 kernel runs the conv and then reused, so that a conv
 // that stays float32 never packs any. Copies share the packing. Safe when two
 // threads run the conv at once (the paired feature branches share the
-// backbone): the pointer is read and published atomically, and a thread that
-// loses the race drops its own packing.
+// backbone): the pointer is read and published atomically, a thread that
+// loses the race drops its own packing, and once published the packing is
+// never replaced, so a pointer to it stays valid while the cache lives.
 class Bf16WeightCache {
  public:
   Bf16WeightCache() = default;
   // Starts from weights packed elsewhere (tests).
   explicit Bf16WeightCache(std::shared_ptr<const simd::Bf16Weights> packed) : packed_(std::move(packed)) {}
-  // w: [cout, cin, taps...] float32, the conv's weights.
-  const simd::Bf16Weights* get(const float* w, int64_t cout, int64_t cin, int64_t taps) const {
-    std::shared_ptr<const simd::Bf16Weights> have = std::atomic_load(&packed_);
-    if (!have || have->cout != cout || have->cin != cin || have->taps != taps) {
-      std::shared_ptr<const simd::Bf16Weights> fresh = simd::pack_bf16_weights(w, cout, cin, taps);
-      std::shared_ptr<const simd::Bf16Weights> expected = have;
-      // On failure `have` becomes the other thread's packing, if it fits.
-      if (std::atomic_compare_exchange_strong(&packed_, &expected, fresh) || expected->cout != cout ||
-          expected->cin != cin || expected->taps != taps)
-        have = fresh;
-      else
-        have = expected;
+  // The packing of w: [cout, cin, taps...] (float32, the conv's weights),
+  // kept alive by the cache and by `keep`. A shape other than the cached
+  // one gets a packing of its own for this call, held by `keep` only.
+  const simd::Bf16Weights* get(const float* w, int64_t cout, int64_t cin, int64_t taps,
+                               std::shared_ptr<const simd::Bf16Weights>& keep) const {
+    auto fits = [&](const simd::Bf16Weights& p) { return p.cout == cout && p.cin == cin && p.taps == taps; };
+    keep = std::atomic_load(&packed_);
+    if (keep && fits(*keep)) return keep.get();
+    std::shared_ptr<const simd::Bf16Weights> fresh = simd::pack_bf16_weights(w, cout, cin, taps);
+    if (!keep) {
+      std::shared_ptr<const simd::Bf16Weights> expected;
+      if (!std::atomic_compare_exchange_strong(&packed_, &expected, fresh) && fits(*expected)) {
+        keep = expected;  // another thread published first
+        return keep.get();
+      }
     }
-    return have.get();  // stays valid: packed_ keeps it until a different shape replaces it
+    keep = fresh;
+    return keep.get();
   }
   // The packing, or nullptr before the first bf16 run.
   const simd::Bf16Weights* packed() const { return std::atomic_load(&packed_).get(); }
@@ -531,7 +536,8 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
     if (y.numel() > 0) {
       const int64_t taps = g.k[0] * g.k[1] * g.k[2];
       const Bf16WeightCache local;
-      const simd::Bf16Weights* packed = (bf16w ? *bf16w : local).get(w.data<float>(), g.cout, g.cin, taps);
+      std::shared_ptr<const simd::Bf16Weights> keep;
+      const simd::Bf16Weights* packed = (bf16w ? *bf16w : local).get(w.data<float>(), g.cout, g.cin, taps, keep);
       simd::conv_forward_bf16(x.data<float>(), *packed, bias ? bias->data<float>() : nullptr, y.data<float>(), g, act,
                               kern);
     }
