@@ -207,6 +207,13 @@ ESM_NO_LIBCALL_LOOPS inline void fill_phase_rows(const float* x, const PhaseBuff
   }
 }
 
+// The parallel fill tasks of a buffer of `nfill` rows: fill_items of them,
+// task i filling rows [i * kFillRowsPerItem, min(nfill, (i + 1) * kFillRowsPerItem)).
+inline int64_t fill_items(int64_t nfill) { return ceil_div(nfill, kFillRowsPerItem); }
+inline void fill_phase_item(const float* x, const PhaseBuffer& b, float* buf, int64_t nfill, int64_t i) {
+  fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
+}
+
 namespace detail {
 
 inline Scratch& scratch_buffer() { return thread_scratch<ScratchUse::ConvInput>(); }
@@ -602,10 +609,10 @@ inline void conv_forward_gemm(const float* x, const float* w, const float* bias,
                              act, y);
     // Prep (in the GEMM's parallel region): buffer rows, then (first chunk) weight panels.
     const int64_t npack = o0 == 0 ? G * panels : 0;
-    const int64_t nfill_items = ceil_div(nfill, kFillRowsPerItem);
+    const int64_t nfill_items = fill_items(nfill);
     run_gemm_conv(c, nfill_items + npack, [&](int64_t i) {
       if (i < nfill_items) {
-        fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
+        fill_phase_item(x, b, buf, nfill, i);
         return;
       }
       i -= nfill_items;
@@ -742,10 +749,10 @@ inline void conv_transpose_phase(const float* x, const float* w, const float* bi
         pack_off += G * a_group_stride;
       }
   const int64_t nfill = planes * b.rows_per_channel();
-  const int64_t nfill_items = ceil_div(nfill, kFillRowsPerItem);
+  const int64_t nfill_items = fill_items(nfill);
   run_gemm_conv(c, nfill_items + static_cast<int64_t>(items.size()), [&](int64_t i) {
     if (i < nfill_items) {
-      fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
+      fill_phase_item(x, b, buf, nfill, i);
       return;
     }
     // pack_panel's layout, A[m][ci * T + t] = w[g*cin_g + ci][m][widx[t]],
@@ -973,8 +980,7 @@ inline void conv_one_output_channel(const float* x, const float* w, const float*
 #if defined(_OPENMP)
 #pragma omp for schedule(static)
 #endif
-    for (int64_t i = 0; i < ceil_div(nfill, kFillRowsPerItem); ++i)
-      fill_phase_rows(x, b, buf, i * kFillRowsPerItem, std::min(nfill, (i + 1) * kFillRowsPerItem));
+    for (int64_t i = 0; i < fill_items(nfill); ++i) fill_phase_item(x, b, buf, nfill, i);
 #if defined(_OPENMP)
 #pragma omp for schedule(static) nowait  // the region's end is the barrier
 #endif
