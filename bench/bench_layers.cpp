@@ -273,7 +273,12 @@ Prepared prepare(const Layer& L) {
       p.act = L.act;
       ys = ops::conv2d_output_shape(xs, ws, p);
       P.y = Tensor::zeros(ys);
-      P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p]() mutable { ops::conv2d(x, w, &b, y, p); };
+      // A conv's bf16 packing persists between its runs, as in the network
+      // (ConvLayer::bf16_cache): timed bf16 runs do not repack the weights.
+      auto cache = std::make_shared<ops::Bf16WeightCache>();
+      P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p, cache]() mutable {
+        ops::detail::conv2d_dispatch(x, w, &b, y, p, cache.get());
+      };
       break;
     }
     case Kind::CT2: {
@@ -293,7 +298,10 @@ Prepared prepare(const Layer& L) {
       p.act = L.act;
       ys = ops::conv3d_output_shape(xs, ws, p);
       P.y = Tensor::zeros(ys);
-      P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p]() mutable { ops::conv3d(x, w, &b, y, p); };
+      auto cache = std::make_shared<ops::Bf16WeightCache>();  // as for conv2d above
+      P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p, cache]() mutable {
+        ops::detail::conv3d_dispatch(x, w, &b, y, p, cache.get());
+      };
       break;
     }
     case Kind::CT3: {

@@ -365,7 +365,8 @@ TEST_CASE("bf16: prepacked weights (the model's path) equal per-call packing") {
     Tensor y = Tensor::zeros(a.shape());
     const ops::Bf16WeightCache cache(W);
     ops::detail::conv2d_dispatch(P.x, P.w, &P.b, y, p, &cache);
-    CHECK(cache.packed() == W.get());  // used as given, not packed again
+    std::shared_ptr<const simd::Bf16Weights> keep;
+    CHECK(cache.get(P.w.data<float>(), c.cout, c.cin, c.k * c.k, keep) == W.get());  // used as given
     CHECK(same_bits(a, y));
   }
 }
@@ -455,6 +456,8 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   CHECK_FALSE(ops::bf16_pointwise_runs(256, 64));  // FP32
   // Through the dispatcher: a conv that float32 runs by Winograd stays there
   // (same bits as FP32) unless AMX is present.
+  ops::ScopedPathPolicy auto_policy(ops::PathPolicy::Auto);  // whatever ESM_CONV_PATH /
+  ops::ScopedWinograd winograd_on(true);                      // ESM_WINOGRAD say
   Case c;
   c.name = "3x3 32->32 40x40", c.cin = 32, c.cout = 32, c.in = {40, 40};
   const Prepared P = prepare(c);

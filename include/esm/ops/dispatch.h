@@ -378,14 +378,21 @@ inline bool bf16_conv_eligible(ConvOp op, const detail::ConvGeom& g) {
 
 // A conv's weights packed for the bf16 kernels (simd::pack_bf16_weights), made
 // the first time a bf16 kernel runs the conv and then reused, so that a conv
-// that stays float32 never packs any. Copies share the packing. Safe when two
-// threads run the conv at once (the paired feature branches share the
-// backbone): the pointer is read and published atomically, a thread that
-// loses the race drops its own packing, and once published the packing is
-// never replaced, so a pointer to it stays valid while the cache lives.
+// that stays float32 never packs any. A copy shares the packing made before
+// it (later ones are its own). Safe when two threads run the conv at once
+// (the paired feature branches share the backbone): the pointer is read and
+// published atomically, a thread that loses the race drops its own packing,
+// and once published the packing is never replaced, so a pointer to it stays
+// valid while the cache lives. Assigning to a cache that another thread is
+// running is not supported (as for the conv's other members).
 class Bf16WeightCache {
  public:
   Bf16WeightCache() = default;
+  Bf16WeightCache(const Bf16WeightCache& o) : packed_(std::atomic_load(&o.packed_)) {}
+  Bf16WeightCache& operator=(const Bf16WeightCache& o) {
+    if (this != &o) std::atomic_store(&packed_, std::atomic_load(&o.packed_));
+    return *this;
+  }
   // Starts from weights packed elsewhere (tests).
   explicit Bf16WeightCache(std::shared_ptr<const simd::Bf16Weights> packed) : packed_(std::move(packed)) {}
   // The packing of w: [cout, cin, taps...] (float32, the conv's weights),
@@ -421,13 +428,15 @@ class Bf16WeightCache {
 //   - AVX512-BF16 only where it measured faster than float32 (bench-layers --precision
 //     bf16, 2 threads, Zen 5, 2026-12-24; its register-only peak is 1.47x the FMA peak,
 //     0.85 vs 0.58 TFLOP/s): not for a conv float32 runs by Winograd (F(2x2, 3x3) saves
-//     2.25x the multiplies; bf16 took 0.40-1.33x of the time, 0.78x summed), not for 1x1
-//     convs (0.67-1.18x, and a bf16 1x1 conv unfuses its inverted residual block), and for
-//     3-d convs only from 64 input channels (8->24 s2: 0.52x, 24->40 s2: 0.89x, 72->72:
-//     1.19x). What is left there: the 2-d 3x3 stride-2 convs (32->48 s2: 1.33x) and the
-//     small-grid 3x3 ones. Summed over bench-layers' layers this choice ran as fast as
-//     float32 (1.01x), where bf16 on every eligible layer took 1.30x longer; a per-layer
-//     best of the two would have saved 2% more.
+//     2.25x the multiplies), not for 1x1 convs (a bf16 1x1 conv also unfuses its inverted
+//     residual block), and for 3-d convs only from 64 input channels (8->24 s2: 0.49-0.57x,
+//     72->72: 1.11-1.39x). What is left there: the 2-d 3x3 stride-2 convs (32->48 s2:
+//     1.12-1.40x) and the small-grid 3x3 ones. This is conservative: those timings first
+//     repacked the bf16 weights on every call (the network packs once); timed with the
+//     packing kept, in a noisy hour, the widest 2-d Winograd and 1x1 convs ran 1.1-1.8x
+//     faster in bf16 (240->240 and 96->96 at 1/16 and 1/8, 160->64, 1248->208) while the
+//     narrow ones and every 3-d Winograd conv stayed slower (0.3-0.9x). Summed over
+//     bench-layers' layers the rule runs at 1.01x fp32's speed.
 inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const detail::ConvGeom& g) {
   if (detail::thread_bf16_kernel_override() >= 0) return bf16_kernel();
   const simd::Bf16Kernel k = simd::best_bf16_kernel();
