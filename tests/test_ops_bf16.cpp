@@ -425,8 +425,12 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   g3.k[0] = 3;
   ops::detail::ConvGeom g3w = g3;  // 3-d, 64 input channels
   g3w.cin = ops::kBf16MinAvx512Cin3d;
-  ops::detail::ConvGeom pw = g2;  // 1x1, 256 -> 64
-  pw.cin = 256, pw.cout = 64, pw.k[1] = pw.k[2] = 1;
+  ops::detail::ConvGeom g2w = g2;  // 2-d 3x3, 64 -> 32
+  g2w.cin = ops::kBf16MinAvx512CinWinograd2d;
+  ops::detail::ConvGeom pw = g2;  // 1x1, 192 -> 64
+  pw.cin = ops::kBf16MinAvx512CinPointwise, pw.cout = 64, pw.k[1] = pw.k[2] = 1;
+  ops::detail::ConvGeom pwn = pw;  // 1x1, 144 -> 64
+  pwn.cin = 144;
   struct Want {
     ConvOp op;
     ConvPath fp32;
@@ -435,7 +439,8 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   };
   const Want wants[] = {
       {ConvOp::Conv2d, ConvPath::Gemm, &g2, true},       {ConvOp::Conv2d, ConvPath::Winograd, &g2, false},
-      {ConvOp::Conv2d, ConvPath::Pointwise, &pw, false}, {ConvOp::Conv3d, ConvPath::Gemm, &g3, false},
+      {ConvOp::Conv2d, ConvPath::Winograd, &g2w, true},  {ConvOp::Conv2d, ConvPath::Pointwise, &pw, true},
+      {ConvOp::Conv2d, ConvPath::Pointwise, &pwn, false}, {ConvOp::Conv3d, ConvPath::Gemm, &g3, false},
       {ConvOp::Conv3d, ConvPath::Gemm, &g3w, true},      {ConvOp::Conv3d, ConvPath::Winograd, &g3w, false},
   };
   for (const Want& w : wants) {
@@ -450,10 +455,21 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   }
   {
     ops::ScopedPrecision prec(Precision::BF16);
-    CHECK(ops::bf16_pointwise_runs(256, 64) == (best == Bf16Kernel::Amx));
+    const bool any = best != Bf16Kernel::None;
+    CHECK(ops::bf16_pointwise_runs(256, 64) == any);
+    CHECK(ops::bf16_pointwise_runs(144, 64) == (best == Bf16Kernel::Amx));
     CHECK_FALSE(ops::bf16_pointwise_runs(64, 256));  // Cin < kBf16MinPointwiseCin
+    // A fused inverted residual block gives way to a bf16 1x1 conv only with AMX or a
+    // forced kernel (bf16_pointwise_unfuses).
+    CHECK(ops::bf16_pointwise_unfuses(256, 64) == (best == Bf16Kernel::Amx));
+    {
+      ops::ScopedBf16Kernel kern(Bf16Kernel::Avx512Bf16);
+      CHECK(ops::bf16_pointwise_unfuses(256, 64));
+      CHECK_FALSE(ops::bf16_pointwise_unfuses(64, 256));
+    }
   }
   CHECK_FALSE(ops::bf16_pointwise_runs(256, 64));  // FP32
+  CHECK_FALSE(ops::bf16_pointwise_unfuses(256, 64));
   // Through the dispatcher: a conv that float32 runs by Winograd stays there
   // (same bits as FP32) unless AMX is present.
   ops::ScopedPathPolicy auto_policy(ops::PathPolicy::Auto);  // whatever ESM_CONV_PATH /

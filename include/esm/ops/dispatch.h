@@ -102,9 +102,12 @@ constexpr int64_t kBf16MinChannels = 8;
 // bf16: 0.2-1.1x below 128 input channels, 1.1-1.6x from 144 up; kernels
 // > 1 tap: 1.4-8x).
 constexpr int64_t kBf16MinPointwiseCin = 128;
-// 3-d convs run on AVX512-BF16 (chosen automatically) only from this many
-// input channels (bf16_kernel_for).
+// On AVX512-BF16 chosen automatically (bf16_kernel_for), from this many
+// input channels: 3-d convs (not those float32 runs by Winograd), 2-d convs
+// that float32 runs by Winograd, and 1x1 convs.
 constexpr int64_t kBf16MinAvx512Cin3d = 64;
+constexpr int64_t kBf16MinAvx512CinWinograd2d = 64;
+constexpr int64_t kBf16MinAvx512CinPointwise = 192;
 // Whether bf16 pays for a groups-1 forward conv of this size (taps = kd*kh*kw).
 inline bool bf16_conv_worthwhile(int64_t cin, int64_t cout, int64_t taps) {
   return cin >= kBf16MinChannels && cout >= kBf16MinChannels && (taps > 1 || cin >= kBf16MinPointwiseCin);
@@ -425,36 +428,50 @@ class Bf16WeightCache {
 // float32 fast path would be `fp32_path`; None: it stays float32. A kernel forced with
 // ScopedBf16Kernel runs every eligible conv (tests reach it that way). Chosen automatically:
 //   - AMX wherever eligible (its tiles peaked at ~14x the FMA rate, bench/RESULTS.md);
-//   - AVX512-BF16 only where it measured faster than float32 (bench-layers --precision
-//     bf16, 2 threads, Zen 5, 2026-12-24; its register-only peak is 1.47x the FMA peak,
-//     0.85 vs 0.58 TFLOP/s): not for a conv float32 runs by Winograd (F(2x2, 3x3) saves
-//     2.25x the multiplies), not for 1x1 convs (a bf16 1x1 conv also unfuses its inverted
-//     residual block), and for 3-d convs only from 64 input channels (8->24 s2: 0.49-0.57x,
-//     72->72: 1.11-1.39x). What is left there: the 2-d 3x3 stride-2 convs (32->48 s2:
-//     1.12-1.40x) and the small-grid 3x3 ones. This is conservative: those timings first
-//     repacked the bf16 weights on every call (the network packs once); timed with the
-//     packing kept, in a noisy hour, the widest 2-d Winograd and 1x1 convs ran 1.1-1.8x
-//     faster in bf16 (240->240 and 96->96 at 1/16 and 1/8, 160->64, 1248->208) while the
-//     narrow ones and every 3-d Winograd conv stayed slower (0.3-0.9x). Summed over
-//     bench-layers' layers the rule runs at 1.01x fp32's speed.
+//   - AVX512-BF16 (register-only peak 1.47x the FMA peak, 0.85 vs 0.58 TFLOP/s on 2 Zen 5
+//     threads) only on the kinds of conv that measured faster than float32 in every one of
+//     five runs of bench-layers --precision bf16 (2 threads, weights packed once,
+//     2026-12-24 20:00 UTC; bf16 / fp32 speedup, range over the runs):
+//       2-d convs not run by Winograd (32->48 s2: 1.12-1.40x);
+//       2-d Winograd convs from 64 input channels (64->32 1.05-1.31x, 96->64 1.09-1.27x,
+//         136->64 1.00-1.08x, 160->64 1.15-1.30x, 96->96 1.09-1.35x, 240->240 1.09-1.36x;
+//         below: 48->48 0.76-0.99x, 40->40 0.63-0.73x, 16->24 0.63-0.93x);
+//       1x1 convs from 192 input channels (384->64 0.89-1.49x, 528->88 1.00-1.47x,
+//         720->120 1.19-1.60x, 1248->208 1.49-1.96x, 208->1248 0.92-1.44x; 144->24
+//         0.46-0.80x), but only outside a fused inverted residual block, which stays fused
+//         in float32 (bf16_pointwise_unfuses);
+//       3-d convs from 64 input channels that float32 does not run by Winograd (72->72:
+//         1.28-1.42x; every 3-d Winograd conv and the narrow 3-d ones: 0.23-0.94x).
 inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const detail::ConvGeom& g) {
   if (detail::thread_bf16_kernel_override() >= 0) return bf16_kernel();
   const simd::Bf16Kernel k = simd::best_bf16_kernel();
   if (k != simd::Bf16Kernel::Avx512Bf16) return k;
   const int64_t taps = g.k[0] * g.k[1] * g.k[2];
-  if (fp32_path == ConvPath::Winograd || fp32_path == ConvPath::Pointwise || taps == 1) return simd::Bf16Kernel::None;
   const bool three_d = op == ConvOp::Conv3d && g.k[0] > 1;
-  if (three_d && g.cin < kBf16MinAvx512Cin3d) return simd::Bf16Kernel::None;
-  return k;
+  bool wins;
+  if (taps == 1) wins = g.cin >= kBf16MinAvx512CinPointwise;
+  else if (three_d) wins = fp32_path != ConvPath::Winograd && g.cin >= kBf16MinAvx512Cin3d;
+  else if (fp32_path == ConvPath::Winograd) wins = g.cin >= kBf16MinAvx512CinWinograd2d;
+  else wins = true;
+  return wins ? k : simd::Bf16Kernel::None;
 }
 
 // Whether a groups-1 1x1 conv2d with these channels runs in bf16 under
-// Precision::BF16 (the fused inverted residual blocks stay fused otherwise).
+// Precision::BF16 when it runs on its own.
 inline bool bf16_pointwise_runs(int64_t cin, int64_t cout) {
   if (precision() != Precision::BF16 || !bf16_conv_worthwhile(cin, cout, 1)) return false;
   detail::ConvGeom g;
   g.cin = cin, g.cout = cout;
   return bf16_kernel_for(ConvOp::Conv2d, ConvPath::Pointwise, g) != simd::Bf16Kernel::None;
+}
+
+// Whether a fused inverted residual block with this 1x1 conv runs unfused so that the conv
+// runs in bf16 (inverted_residual_fusable): with AMX or a forced kernel, yes; with
+// AVX512-BF16 chosen automatically, no: its 1x1 gains are 1.2-1.5x at most, and the fused
+// float32 block never writes its expanded tensor.
+inline bool bf16_pointwise_unfuses(int64_t cin, int64_t cout) {
+  if (!bf16_pointwise_runs(cin, cout)) return false;
+  return detail::thread_bf16_kernel_override() >= 0 || simd::best_bf16_kernel() != simd::Bf16Kernel::Avx512Bf16;
 }
 
 inline ConvPath last_conv_path(ConvOp op) { return detail::thread_last_paths()[int(op)]; }

@@ -50,7 +50,7 @@ inline bool inverted_residual_fusable(const Shape& x, int64_t mid, int64_t cout)
   if (path_policy() == PathPolicy::ForceReference || !fusion_enabled()) return false;
   if (x.rank() != 4 || x[0] != 1) return false;
   if (mid * x[2] * x[3] < (cout > 0 ? kFusedIRMinFloats : kFusedIRMinFloatsNoProjection)) return false;
-  if (bf16_pointwise_runs(x[1], mid) || (cout > 0 && bf16_pointwise_runs(mid, cout)))
+  if (bf16_pointwise_unfuses(x[1], mid) || (cout > 0 && bf16_pointwise_unfuses(mid, cout)))
     return false;  // that 1x1 conv runs in bf16 unfused
   return true;
 }
