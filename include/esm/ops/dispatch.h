@@ -429,9 +429,9 @@ class Bf16WeightCache {
 // ScopedBf16Kernel runs every eligible conv (tests reach it that way). Chosen automatically:
 //   - AMX wherever eligible (its tiles peaked at ~14x the FMA rate, bench/RESULTS.md);
 //   - AVX512-BF16 (register-only peak 1.47x the FMA peak, 0.85 vs 0.58 TFLOP/s on 2 Zen 5
-//     threads) only on the kinds of conv that measured faster than float32 in every one of
-//     five runs of bench-layers --precision bf16 (2 threads, weights packed once,
-//     2026-12-24 20:00 UTC; bf16 / fp32 speedup, range over the runs):
+//     threads) only on the kinds of conv that measured faster than float32 in (nearly)
+//     every one of five runs of bench-layers --precision bf16 (2 threads, weights packed
+//     once, 2026-12-24 20:00 UTC, a busy host; bf16 / fp32 speedup, range over the runs):
 //       2-d convs not run by Winograd (32->48 s2: 1.12-1.40x);
 //       2-d Winograd convs from 64 input channels (64->32 1.05-1.31x, 96->64 1.09-1.27x,
 //         136->64 1.00-1.08x, 160->64 1.15-1.30x, 96->96 1.09-1.35x, 240->240 1.09-1.36x;
@@ -467,8 +467,9 @@ inline bool bf16_pointwise_runs(int64_t cin, int64_t cout) {
 
 // Whether a fused inverted residual block with this 1x1 conv runs unfused so that the conv
 // runs in bf16 (inverted_residual_fusable): with AMX or a forced kernel, yes; with
-// AVX512-BF16 chosen automatically, no: its 1x1 gains are 1.2-1.5x at most, and the fused
-// float32 block never writes its expanded tensor.
+// AVX512-BF16 chosen automatically, no: the fused float32 block never writes its expanded
+// tensor, and the one such 1x1 conv in the networks (288->48 at 1/8, M and L) measured
+// 0.75-1.31x in bf16.
 inline bool bf16_pointwise_unfuses(int64_t cin, int64_t cout) {
   if (!bf16_pointwise_runs(cin, cout)) return false;
   return detail::thread_bf16_kernel_override() >= 0 || simd::best_bf16_kernel() != simd::Bf16Kernel::Avx512Bf16;
