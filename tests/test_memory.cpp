@@ -183,7 +183,7 @@ TEST_CASE("memory: the bf16 path runs allocation-free after the first run") {
     m.set_precision(bf16 ? esm::ops::Precision::BF16 : esm::ops::Precision::FP32);
     check_second_run_allocation_free(m, l, r);  // the automatic choice (ops::bf16_kernel_for)
     // The kernel forced, so that it runs every eligible conv (without AMX the
-    // automatic choice leaves most of them in float32).
+    // automatic choice leaves the narrow ones in float32).
     esm::Model m2 = esm::Model::synthetic(esm::model_config_from_name(name), 2024);
     m2.set_precision(bf16 ? esm::ops::Precision::BF16 : esm::ops::Precision::FP32);
     esm::ops::ScopedBf16Kernel kern(esm::ops::simd::best_bf16_kernel());

@@ -430,7 +430,7 @@ TEST_CASE("model: the paired feature branches give the serial result bit for bit
   // layers both branches share (the backbone, the stems) from two threads
   // at once (ConvLayer::bf16_cache publishes them atomically). The best
   // kernel is forced, so that it runs every eligible conv (without AMX the
-  // automatic choice leaves most of them in float32).
+  // automatic choice leaves the narrow ones in float32).
   const esm::ops::ScopedBf16Kernel forced_kernel(esm::ops::simd::best_bf16_kernel());
   for (const Variant6& v : kVariants) {
     const std::string tag = v.tag;

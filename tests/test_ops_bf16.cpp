@@ -282,7 +282,11 @@ TEST_CASE("bf16: AMX and AVX512-BF16 agree; results independent of threads and o
 TEST_CASE("bf16: float32 fallback, float32-only convs, reference policy") {
   const Case c = bf16_cases()[2];
   const Prepared P = prepare(c);
-  const Tensor y32 = run(c, P.x, P.w, P.b);
+  Tensor y32;
+  {
+    ops::ScopedPrecision prec(Precision::FP32);  // whatever ESM_PRECISION says
+    y32 = run(c, P.x, P.w, P.b);
+  }
   const ConvPath p32 = ops::last_conv_path(ConvOp::Conv2d);
   CHECK(p32 == ConvPath::Gemm);
   {
@@ -384,7 +388,7 @@ TEST_CASE("bf16: model level (synthetic S-gwc): fp32 unchanged, bf16 close") {
   Tensor b_forced;
   {
     // The best kernel on every eligible conv (without AMX the automatic
-    // choice leaves most convs in float32).
+    // choice leaves the narrow convs in float32).
     ops::ScopedBf16Kernel kern(simd::best_bf16_kernel());
     b_forced = m.infer_tensor(l, r);
   }
@@ -427,10 +431,13 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   g3w.cin = ops::kBf16MinAvx512Cin3d;
   ops::detail::ConvGeom g2w = g2;  // 2-d 3x3, 64 -> 32
   g2w.cin = ops::kBf16MinAvx512CinWinograd2d;
-  ops::detail::ConvGeom pw = g2;  // 1x1, 192 -> 64
+  ops::detail::ConvGeom g2n = g2;  // 2-d 3x3, 63 -> 32
+  g2n.cin = ops::kBf16MinAvx512CinWinograd2d - 1;
+  ops::detail::ConvGeom pw = g2;  // 1x1, 256 -> 64
   pw.cin = ops::kBf16MinAvx512CinPointwise, pw.cout = 64, pw.k[1] = pw.k[2] = 1;
-  ops::detail::ConvGeom pwn = pw;  // 1x1, 144 -> 64
-  pwn.cin = 144;
+  ops::detail::ConvGeom pwn = pw;  // 1x1, 255 -> 64
+  pwn.cin = ops::kBf16MinAvx512CinPointwise - 1;
+  ops::detail::ConvGeom pw3 = pw;  // 1x1x1, 256 -> 64
   struct Want {
     ConvOp op;
     ConvPath fp32;
@@ -439,8 +446,10 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
   };
   const Want wants[] = {
       {ConvOp::Conv2d, ConvPath::Gemm, &g2, true},       {ConvOp::Conv2d, ConvPath::Winograd, &g2, false},
-      {ConvOp::Conv2d, ConvPath::Winograd, &g2w, true},  {ConvOp::Conv2d, ConvPath::Pointwise, &pw, true},
-      {ConvOp::Conv2d, ConvPath::Pointwise, &pwn, false}, {ConvOp::Conv3d, ConvPath::Gemm, &g3, false},
+      {ConvOp::Conv2d, ConvPath::Winograd, &g2w, true},  {ConvOp::Conv2d, ConvPath::Winograd, &g2n, false},
+      {ConvOp::Conv2d, ConvPath::Pointwise, &pw, true},  {ConvOp::Conv2d, ConvPath::Pointwise, &pwn, false},
+      {ConvOp::Conv2d, ConvPath::Gemm, &pw, false},      // a 1x1 stride-2 conv (float32 GEMM)
+      {ConvOp::Conv3d, ConvPath::Pointwise, &pw3, false}, {ConvOp::Conv3d, ConvPath::Gemm, &g3, false},
       {ConvOp::Conv3d, ConvPath::Gemm, &g3w, true},      {ConvOp::Conv3d, ConvPath::Winograd, &g3w, false},
   };
   for (const Want& w : wants) {
@@ -458,6 +467,7 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
     const bool any = best != Bf16Kernel::None;
     CHECK(ops::bf16_pointwise_runs(256, 64) == any);
     CHECK(ops::bf16_pointwise_runs(144, 64) == (best == Bf16Kernel::Amx));
+    CHECK(ops::bf16_pointwise_runs(ops::kBf16MinAvx512CinPointwise - 1, 64) == (best == Bf16Kernel::Amx));
     CHECK_FALSE(ops::bf16_pointwise_runs(64, 256));  // Cin < kBf16MinPointwiseCin
     // A fused inverted residual block gives way to a bf16 1x1 conv only with AMX or a
     // forced kernel (bf16_pointwise_unfuses).
@@ -468,16 +478,23 @@ TEST_CASE("bf16: the automatic kernel choice (ops::bf16_kernel_for)") {
       CHECK_FALSE(ops::bf16_pointwise_unfuses(64, 256));
     }
   }
-  CHECK_FALSE(ops::bf16_pointwise_runs(256, 64));  // FP32
-  CHECK_FALSE(ops::bf16_pointwise_unfuses(256, 64));
-  // Through the dispatcher: a conv that float32 runs by Winograd stays there
-  // (same bits as FP32) unless AMX is present.
+  {
+    ops::ScopedPrecision prec(Precision::FP32);  // whatever ESM_PRECISION says
+    CHECK_FALSE(ops::bf16_pointwise_runs(256, 64));
+    CHECK_FALSE(ops::bf16_pointwise_unfuses(256, 64));
+  }
+  // Through the dispatcher: a conv with fewer than 64 input channels that float32
+  // runs by Winograd stays there (same bits as FP32) unless AMX is present.
   ops::ScopedPathPolicy auto_policy(ops::PathPolicy::Auto);  // whatever ESM_CONV_PATH /
   ops::ScopedWinograd winograd_on(true);                      // ESM_WINOGRAD say
   Case c;
   c.name = "3x3 32->32 40x40", c.cin = 32, c.cout = 32, c.in = {40, 40};
   const Prepared P = prepare(c);
-  const Tensor y32 = run(c, P.x, P.w, P.b);
+  Tensor y32;
+  {
+    ops::ScopedPrecision fp32(Precision::FP32);  // whatever ESM_PRECISION says
+    y32 = run(c, P.x, P.w, P.b);
+  }
   REQUIRE(ops::last_conv_path(ConvOp::Conv2d) == ConvPath::Winograd);
   ops::ScopedPrecision prec(Precision::BF16);
   const Tensor y16 = run(c, P.x, P.w, P.b);

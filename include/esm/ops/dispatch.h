@@ -27,7 +27,7 @@
 //   Depthwise        conv2d with groups == Cin == Cout: direct SIMD kernel
 //   TransposedPhase  every conv_transpose2d/3d: sub-pixel (stride phase) decomposition into
 //                    stride-1 implicit GEMMs
-//   Bf16Amx          under Precision::BF16 (below): a Pointwise/Gemm conv in bfloat16 on AMX tiles
+//   Bf16Amx          under Precision::BF16 (below): an eligible conv (any fast path) in bfloat16 on AMX tiles
 //   Bf16Avx512       the same on AVX512-BF16 dot products (CPUs without AMX)
 // Fast paths accumulate in float32 (FMA) in a different order than the
 // reference (double): results agree to ~1e-6 relative of the accumulated
@@ -35,7 +35,7 @@
 //
 // Precision (which arithmetic the dense forward convs use):
 //   Precision::FP32   float32 everywhere (default; results never depend on the bf16 code)
-//   Precision::BF16   conv2d / conv3d with groups 1 that would run Pointwise or Gemm, with
+//   Precision::BF16   conv2d / conv3d with groups 1 that would run a fast path, with
 //                     Cin >= kBf16MinChannels and Cout >= kBf16MinChannels (1x1: Cin >=
 //                     kBf16MinPointwiseCin; bf16_conv_worthwhile), run in bfloat16
 //                     (x and w rounded to bf16, float32 accumulation, float32 bias, activation
@@ -102,12 +102,13 @@ constexpr int64_t kBf16MinChannels = 8;
 // bf16: 0.2-1.1x below 128 input channels, 1.1-1.6x from 144 up; kernels
 // > 1 tap: 1.4-8x).
 constexpr int64_t kBf16MinPointwiseCin = 128;
-// On AVX512-BF16 chosen automatically (bf16_kernel_for), from this many
-// input channels: 3-d convs (not those float32 runs by Winograd), 2-d convs
-// that float32 runs by Winograd, and 1x1 convs.
+// On AVX512-BF16 chosen automatically (bf16_kernel_for), the fewest input
+// channels for bf16: 3-d convs (not those float32 runs by Winograd) ...
 constexpr int64_t kBf16MinAvx512Cin3d = 64;
+// ... 2-d convs that float32 runs by Winograd ...
 constexpr int64_t kBf16MinAvx512CinWinograd2d = 64;
-constexpr int64_t kBf16MinAvx512CinPointwise = 192;
+// ... and 2-d 1x1 stride-1 convs (float32's Pointwise path).
+constexpr int64_t kBf16MinAvx512CinPointwise = 256;
 // Whether bf16 pays for a groups-1 forward conv of this size (taps = kd*kh*kw).
 inline bool bf16_conv_worthwhile(int64_t cin, int64_t cout, int64_t taps) {
   return cin >= kBf16MinChannels && cout >= kBf16MinChannels && (taps > 1 || cin >= kBf16MinPointwiseCin);
@@ -436,10 +437,12 @@ class Bf16WeightCache {
 //       2-d Winograd convs from 64 input channels (64->32 1.05-1.31x, 96->64 1.09-1.27x,
 //         136->64 1.00-1.08x, 160->64 1.15-1.30x, 96->96 1.09-1.35x, 240->240 1.09-1.36x;
 //         below: 48->48 0.76-0.99x, 40->40 0.63-0.73x, 16->24 0.63-0.93x);
-//       1x1 convs from 192 input channels (384->64 0.89-1.49x, 528->88 1.00-1.47x,
-//         720->120 1.19-1.60x, 1248->208 1.49-1.96x, 208->1248 0.92-1.44x; 144->24
-//         0.46-0.80x), but only outside a fused inverted residual block, which stays fused
-//         in float32 (bf16_pointwise_unfuses);
+//       2-d 1x1 stride-1 convs from 256 input channels (288->48 0.75-1.31x, 384->64
+//         0.89-1.49x, 528->88 1.00-1.47x, 720->120 1.19-1.60x, 1248->208 1.49-1.96x;
+//         below: 208->1248 0.92-1.44x, 144->24 0.46-0.80x, and the 192->32 / 192->64
+//         projections of S, not measured), but only outside a fused inverted residual
+//         block, which stays fused in float32 (bf16_pointwise_unfuses); other 1x1 convs
+//         (stride 2, 1x1x1) stay float32;
 //       3-d convs from 64 input channels that float32 does not run by Winograd (72->72:
 //         1.28-1.42x; every 3-d Winograd conv and the narrow 3-d ones: 0.23-0.94x).
 inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const detail::ConvGeom& g) {
@@ -449,7 +452,7 @@ inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const det
   const int64_t taps = g.k[0] * g.k[1] * g.k[2];
   const bool three_d = op == ConvOp::Conv3d && g.k[0] > 1;
   bool wins;
-  if (taps == 1) wins = g.cin >= kBf16MinAvx512CinPointwise;
+  if (taps == 1) wins = op == ConvOp::Conv2d && fp32_path == ConvPath::Pointwise && g.cin >= kBf16MinAvx512CinPointwise;
   else if (three_d) wins = fp32_path != ConvPath::Winograd && g.cin >= kBf16MinAvx512Cin3d;
   else if (fp32_path == ConvPath::Winograd) wins = g.cin >= kBf16MinAvx512CinWinograd2d;
   else wins = true;
@@ -468,8 +471,9 @@ inline bool bf16_pointwise_runs(int64_t cin, int64_t cout) {
 // Whether a fused inverted residual block with this 1x1 conv runs unfused so that the conv
 // runs in bf16 (inverted_residual_fusable): with AMX or a forced kernel, yes; with
 // AVX512-BF16 chosen automatically, no: the fused float32 block never writes its expanded
-// tensor, and the one such 1x1 conv in the networks (288->48 at 1/8, M and L) measured
-// 0.75-1.31x in bf16.
+// tensor, and bf16 gains 1.5x at most on such a conv. (At KITTI size no fused block of the
+// shipped networks has a 1x1 conv that wide: M and L's blocks have squeeze-excitation, so
+// their projections always run on their own; this matters for S on larger inputs.)
 inline bool bf16_pointwise_unfuses(int64_t cin, int64_t cout) {
   if (!bf16_pointwise_runs(cin, cout)) return false;
   return detail::thread_bf16_kernel_override() >= 0 || simd::best_bf16_kernel() != simd::Bf16Kernel::Avx512Bf16;

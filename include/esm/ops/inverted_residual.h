@@ -12,7 +12,7 @@
 // convs when it says no: with fusion off (ops::set_fusion, ESM_FUSION=0),
 // under PathPolicy::ForceReference (the scalar
 // specification), for batches > 1, when a 1x1 conv would run in bf16 under
-// Precision::BF16, and for small expanded tensors (those stay in cache
+// Precision::BF16 with AMX or a forced kernel (bf16_pointwise_unfuses), and for small expanded tensors (those stay in cache
 // anyway). The fused result is bit-identical to the separate fast paths
 // (tests/test_fused_ir.cpp), so the golden tolerances do not change.
 #pragma once
