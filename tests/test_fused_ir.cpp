@@ -1,5 +1,6 @@
 // The fused inverted-residual path (esm/ops/inverted_residual.h,
-// esm/ops/simd/fused_ir.h) against the separate convs it replaces:
+// esm/ops/simd/fused_ir.h), and the fused 3x3 + 1x1 pair (esm/ops/conv_pair.h,
+// at the end), against the separate convs they replace:
 //   * bit-identical to the unfused fast paths (pointwise GEMM, depthwise,
 //     add_inplace), which are themselves tested against the reference in
 //     test_ops_fast.cpp: over strides 1/2, kernels 3/5/7, odd widths, tiny
@@ -245,8 +246,8 @@ TEST_CASE("fused depthwise-separable block: the op entry point and its errors") 
 // The fused blocks are in the backbones, which the gwc and nc variants of a
 // size share: S's MobileNetV2 (projection fused; at 352 x 256 its block1.0
 // expands to 2.2 Mi floats; at 704 x 384 block0 is fused too) and the EfficientNet-B2 of M and L (SE blocks:
-// expansion + depthwise fused, from 4 Mi floats: 704 x 256). Each model's
-// disparity must not change. (Sized for the ASan build of CI: ~4 min there.)
+// expansion + depthwise fused, from 4 Mi floats: 704 x 256); L's dm4x.2 + dm4x.3 pair
+// (ops/conv_pair.h) is fused too. Each model's disparity must not change. (Sized for the ASan build of CI: ~4 min there.)
 TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
   struct Run {
     const char* name;
@@ -261,14 +262,193 @@ TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
     ops::reset_conv_path_counts();
     const esm::Disparity fused_d = m.infer(l, r);
     CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) > 0);
+    // L's dm4x.2 + dm4x.3 (32 x 126 x 350 floats between them at 704 x 256)
+    if (std::string(run.name)[0] == 'L') CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedWinogradPw) > 0);
     esm::Disparity plain_d;
     {
       ops::ScopedFusion off(false);
       ops::reset_conv_path_counts();
       plain_d = m.infer(l, r);
       CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) == 0);
+      CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedWinogradPw) == 0);
     }
     REQUIRE(fused_d.values.size() == plain_d.values.size());
     CHECK(fused_d.values == plain_d.values);
   }
+}
+
+// ---------------------------------------------------------------------------
+// A 3x3 Winograd conv and the 1x1 conv after it (ops/conv_pair.h,
+// simd::WinogradPointwise): bit-identical to simd::conv_winograd then
+// simd::conv_pointwise (the paths the dispatcher runs them on separately),
+// within the fast-path tolerance of the reference, on 1 and 2 threads; the
+// rules; the errors.
+
+namespace {
+
+struct PairCase {
+  int64_t n, cin, c, cout, H, W;
+  int pad_a, pad_b;
+  Activation act_a, act_b;
+  bool bias;
+};
+
+struct PairData {
+  Tensor x, wa, ba, wb, bb;
+  ops::Conv2dParams a, b;
+};
+
+PairData make_pair(const PairCase& k, uint64_t seed) {
+  PairData d;
+  d.x = random_tensor(Shape{k.n, k.cin, k.H, k.W}, seed);
+  d.wa = random_tensor(Shape{k.c, k.cin, 3, 3}, seed + 1, 1.0f / float(3 * k.cin));
+  d.ba = random_tensor(Shape{k.c}, seed + 2, 0.5f);
+  d.wb = random_tensor(Shape{k.cout, k.c, 1, 1}, seed + 3, 1.0f / float(k.c));
+  d.bb = random_tensor(Shape{k.cout}, seed + 4, 0.5f);
+  d.a.pad_h = d.a.pad_w = k.pad_a;
+  d.a.act = k.act_a;
+  d.b.pad_h = d.b.pad_w = k.pad_b;
+  d.b.act = k.act_b;
+  return d;
+}
+
+Shape pair_out_shape(const PairData& d) {
+  return ops::conv2d_output_shape(ops::conv2d_output_shape(d.x.shape(), d.wa.shape(), d.a), d.wb.shape(), d.b);
+}
+
+// The two convs one after the other: the fast paths themselves, or the reference.
+Tensor pair_separate(const PairCase& k, const PairData& d, bool reference) {
+  const Tensor* ba = k.bias ? &d.ba : nullptr;
+  const Tensor* bb = k.bias ? &d.bb : nullptr;
+  Tensor y = Tensor::zeros(ops::conv2d_output_shape(d.x.shape(), d.wa.shape(), d.a));
+  Tensor z = Tensor::zeros(pair_out_shape(d));
+  if (reference) {
+    ops::conv2d_ref(d.x, d.wa, ba, y, d.a);
+    ops::conv2d_ref(y, d.wb, bb, z, d.b);
+    return z;
+  }
+  const ops::detail::ConvGeom ga = ops::detail::conv2d_geom(d.x.shape(), d.wa.shape(), y.shape(), d.a);
+  const ops::detail::ConvGeom gb = ops::detail::conv2d_geom(y.shape(), d.wb.shape(), z.shape(), d.b);
+  simd::conv_winograd(d.x.data<float>(), d.wa.data<float>(), ba ? ba->data<float>() : nullptr, y.data<float>(), ga,
+                      k.act_a);
+  simd::conv_pointwise(y.data<float>(), d.wb.data<float>(),
+                       bb ? bb->data<float>() : nullptr, z.data<float>(), gb, k.act_b);
+  return z;
+}
+
+Tensor pair_fused(const PairCase& k, const PairData& d) {
+  Tensor z = Tensor::zeros(pair_out_shape(d));
+  float* pz = z.data<float>();
+  for (int64_t i = 0; i < z.numel(); ++i) pz[i] = 12345.0f;  // every element must be written
+  ops::fused_conv3x3_conv1x1(d.x, d.wa, k.bias ? &d.ba : nullptr, d.a, d.wb, k.bias ? &d.bb : nullptr, d.b, z);
+  return z;
+}
+
+}  // namespace
+
+TEST_CASE("fused 3x3 + 1x1 convs: bit-identical to the separate fast paths, close to the reference") {
+  const Activation ge = Activation::GELU, si = Activation::SiLU;
+  const PairCase pairs[] = {
+      {1, 32, 32, 32, 40, 70, 1, 1, ge, ge, true},    // ESM's dm*.2 + dm*.3 (1x1 with padding 1)
+      {1, 16, 24, 20, 33, 45, 1, 0, si, Activation::None, true},  // odd rows: a last tile row of one row
+      {2, 8, 16, 40, 17, 19, 0, 2, Activation::ReLU, ge, false},  // two images, no padding, 1x1 padding 2
+      {1, 32, 32, 32, 95, 311, 1, 1, ge, ge, true},   // many tile rows per thread, W not a multiple of kNR
+      {1, 8, 8, 8, 3, 3, 1, 1, ge, ge, true},         // one tile row, one tile
+      {1, 16, 16, 16, 32, 64, 1, 0, ge, ge, true},    // y's planes a multiple of 4 KiB (rows_crowd_l1)
+  };
+  uint64_t seed = 900;
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    for (const PairCase& k : pairs) {
+      CAPTURE(threads);
+      const std::string what = "n " + std::to_string(k.n) + " " + std::to_string(k.cin) + "->" +
+                               std::to_string(k.c) + "->" + std::to_string(k.cout) + " " + std::to_string(k.H) + "x" +
+                               std::to_string(k.W) + " pads " + std::to_string(k.pad_a) + "/" +
+                               std::to_string(k.pad_b);
+      CAPTURE(what);
+      const PairData d = make_pair(k, seed += 10);
+      const Tensor f = pair_fused(k, d);
+      CHECK(bit_equal(f, pair_separate(k, d, false)));
+      ESM_CHECK_CLOSE(f, pair_separate(k, d, true), 1e-5, 1e-5, what);
+      CHECK(ops::last_conv_path(ops::ConvOp::Conv2d) == ops::ConvPath::FusedWinogradPw);
+    }
+  }
+  esm::set_num_threads(2);
+  CHECK(std::string(ops::conv_path_name(ops::ConvPath::FusedWinogradPw)) == "fused-winograd-pw");
+}
+
+TEST_CASE("fused 3x3 + 1x1 convs: when the dispatcher fuses, and the errors") {
+  // dm4x.2 + dm4x.3 of L at 1/2 of 384 x 1248: 32 x 190 x 622 floats between them.
+  const PairCase big{1, 32, 32, 32, 190, 622, 1, 1, Activation::GELU, Activation::GELU, true};
+  const PairData d = make_pair(big, 7);
+  auto fusable = [&](const PairData& p) {
+    return ops::conv3x3_conv1x1_fusable(p.x.shape(), p.wa.shape(), p.a, p.wb.shape(), p.b);
+  };
+  {
+    ops::ScopedPrecision fp32(ops::Precision::FP32);
+    CHECK(fusable(d));
+    {
+      ops::ScopedPathPolicy ref(ops::PathPolicy::ForceReference);
+      CHECK_FALSE(fusable(d));
+    }
+    {
+      ops::ScopedPathPolicy fast(ops::PathPolicy::ForceFast);
+      CHECK(fusable(d));
+    }
+    {
+      ops::ScopedFusion off(false);
+      CHECK_FALSE(fusable(d));
+    }
+    {
+      ops::ScopedWinograd off(false);  // the 3x3 conv would run as an implicit GEMM
+      CHECK_FALSE(fusable(d));
+    }
+    // Below kFusedConvPairMinFloats between the convs: separate.
+    const PairData small = make_pair(PairCase{1, 32, 32, 32, 96, 312, 1, 1, Activation::GELU, Activation::GELU, true}, 8);
+    CHECK(32 * 96 * 312 < ops::kFusedConvPairMinFloats);
+    CHECK_FALSE(fusable(small));
+    // Not a 3x3 stride-1 conv and a 1x1 stride-1 conv.
+    PairData strided = d;
+    strided.a.stride_h = strided.a.stride_w = 2;
+    CHECK_FALSE(fusable(strided));
+    PairData grouped = d;
+    grouped.b.groups = 2;
+    grouped.wb = random_tensor(Shape{32, 16, 1, 1}, 9);
+    CHECK_FALSE(fusable(grouped));
+    PairData five = d;
+    five.wa = random_tensor(Shape{32, 32, 5, 5}, 10);
+    CHECK_FALSE(fusable(five));
+    PairData mismatch = d;
+    mismatch.wb = random_tensor(Shape{32, 16, 1, 1}, 11);  // 16 input channels after a 32-channel conv
+    CHECK_FALSE(fusable(mismatch));
+  }
+  // A conv that would run in bf16 is not fused (with a forced kernel, where the machine has one).
+  if (simd::best_bf16_kernel() != simd::Bf16Kernel::None) {
+    ops::ScopedPrecision bf16(ops::Precision::BF16);
+    ops::ScopedBf16Kernel forced(simd::best_bf16_kernel());
+    CHECK_FALSE(fusable(d));
+  } else {
+    MESSAGE("no bf16 kernel on this machine: the bf16 rule of conv3x3_conv1x1_fusable is not exercised");
+  }
+  // Errors of the entry point: a pair the kernel does not compute, bad shapes.
+  const PairCase k = big;
+  PairData five = d;
+  five.wa = random_tensor(Shape{32, 32, 5, 5}, 12);
+  Tensor z5 = Tensor::zeros(pair_out_shape(five));
+  CHECK_THROWS_WITH_AS(ops::fused_conv3x3_conv1x1(five.x, five.wa, &five.ba, five.a, five.wb, &five.bb, five.b, z5),
+                       doctest::Contains("are not a 3x3 stride-1 conv"), esm::Error);
+  Tensor wrong = Tensor::zeros(Shape{1, 32, 190, 622});  // the 1x1 conv's padding forgotten
+  CHECK_THROWS_WITH_AS(ops::fused_conv3x3_conv1x1(d.x, d.wa, &d.ba, d.a, d.wb, &d.bb, d.b, wrong),
+                       doctest::Contains("output has shape"), esm::Error);
+  const Tensor bad_bias = random_tensor(Shape{31}, 13);
+  Tensor z = Tensor::zeros(pair_out_shape(d));
+  CHECK_THROWS_AS(ops::fused_conv3x3_conv1x1(d.x, d.wa, &bad_bias, d.a, d.wb, &d.bb, d.b, z), esm::Error);
+  PairData mismatch = d;
+  mismatch.wb = random_tensor(Shape{32, 16, 1, 1}, 14);
+  CHECK_THROWS_AS(ops::fused_conv3x3_conv1x1(mismatch.x, mismatch.wa, nullptr, mismatch.a, mismatch.wb, nullptr,
+                                             mismatch.b, z),
+                  esm::Error);
+  // The large case itself: the same bits as the separate fast paths.
+  const Tensor f = pair_fused(k, d);
+  CHECK(bit_equal(f, pair_separate(k, d, false)));
 }

@@ -33,6 +33,7 @@
 #include "esm/ops/simd/bf16_conv.h"
 #include "esm/ops/dispatch.h"
 #include "esm/ops/inverted_residual.h"
+#include "esm/ops/conv_pair.h"
 #include "esm/ops/batchnorm.h"
 #include "esm/ops/squeeze_excite.h"
 #include "esm/ops/layernorm.h"

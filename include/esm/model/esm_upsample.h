@@ -109,6 +109,7 @@ class EsmStep {
                   basic_conv(ws, p + ".dm" + t + "x.1", ConvKind::Conv2d, geom(3, 1, 1)),
                   basic_conv(ws, p + ".dm" + t + "x.2", ConvKind::Conv2d, geom(3, 1, 1)),
                   basic_conv(ws, p + ".dm" + t + "x.3", ConvKind::Conv2d, geom(1, 1, 1))};
+    dm_fused_name_ = p + ".dm" + t + "x.fused(2+3)";
     spx_ = basic_conv_bn(ws, p + ".spx_" + t + "x", 1, Activation::GELU);
     if (d.first) {
       to_feat_ = make_conv(ws, ConvKind::Conv2d, p + ".to_feat", "", geom(3, 1, 1), Activation::None, false);
@@ -125,7 +126,9 @@ class EsmStep {
   // disp [1, 1, h, w] -> [1, 1, h r, w r]. Intermediates are kept as `stage`_<name>.
   Tensor forward(const Tensor& disp, const EsmStepFeatures& f, const std::string& stage,
                  const RunContext& ctx) const {
-    Tensor dm = dm_.forward(disp, ctx);
+    // dm.2 + dm.3 fused where the dispatcher allows (L's 1/2 step).
+    Tensor dm = dm_.layers[1].forward(dm_.layers[0].forward(disp, ctx), ctx);
+    dm = conv3x3_conv1x1_forward(dm_.layers[2], dm_.layers[3], dm_fused_name_, dm, ctx);
     ctx.keep(stage + "_dm", dm);
     Tensor cat = cat_channels({dm, f.spx}, ctx);
     dm = Tensor();  // intermediates are dropped after their last use (the arena reuses them)
@@ -151,6 +154,7 @@ class EsmStep {
  private:
   EsmStepDims dims_;
   ConvSeq dm_, spx_;
+  std::string dm_fused_name_;  // the profile's name for dm.2 + dm.3 fused
   ConvLayer to_feat_, up_, tail_;
   std::vector<FMBlock> blocks_;
   UpRefinement ref_;

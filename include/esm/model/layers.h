@@ -261,6 +261,22 @@ struct ConvSeq {
   }
 };
 
+// b(a(x)) for a 3x3 stride-1 conv a and a 1x1 conv b (ESM's dm*.2, dm*.3),
+// in one fused call where ops::conv3x3_conv1x1_fusable allows it (the same
+// bits as the two convs one after the other, ops/conv_pair.h); profiled as
+// `fused_name`.
+inline Tensor conv3x3_conv1x1_forward(const ConvLayer& a, const ConvLayer& b, const std::string& fused_name,
+                                      const Tensor& x, const RunContext& ctx) {
+  const bool two_d = a.kind == ConvKind::Conv2d && b.kind == ConvKind::Conv2d;
+  if (!two_d || !ops::conv3x3_conv1x1_fusable(x.shape(), a.weight.shape(), a.p2(), b.weight.shape(), b.p2()))
+    return b.forward(a.forward(x, ctx), ctx);
+  const Shape ys = a.output_shape(x.shape());
+  Tensor z = ctx.alloc_uninit(b.output_shape(ys));  // the fused kernel writes all of z
+  Profiler::Scope timer(ctx.profiler, fused_name, false, ctx.profiler ? a.macs(x.shape()) + b.macs(ys) : 0);
+  ops::fused_conv3x3_conv1x1(x, a.weight, &a.bias, a.p2(), b.weight, &b.bias, b.p2(), z);
+  return z;
+}
+
 // A BasicConv of the reference: conv (no bias) -> BN -> GELU, names
 // `prefix.conv` and `prefix.bn`; `bn`/`gelu` switch them off as the reference's flags do.
 inline ConvLayer basic_conv(const WeightStore& ws, const std::string& prefix, ConvKind kind, const ConvGeometry& g,

@@ -78,6 +78,8 @@ enum class PathPolicy : uint8_t { Auto = 0, ForceReference, ForceFast };
 enum class ConvOp : uint8_t { Conv2d = 0, ConvTranspose2d, Conv3d, ConvTranspose3d };
 // FusedPwDw: an inverted-residual block's 1x1 expansion + depthwise conv
 // (+ projection) in one pass over row bands (ops/inverted_residual.h).
+// FusedWinogradPw: a 3x3 Winograd conv + the 1x1 conv after it, the 1x1 conv
+// run on each tile row as it is made (ops/conv_pair.h).
 enum class ConvPath : uint8_t {
   None = 0,
   Reference,
@@ -88,10 +90,11 @@ enum class ConvPath : uint8_t {
   Bf16Amx,
   Bf16Avx512,
   FusedPwDw,
-  Winograd
+  Winograd,
+  FusedWinogradPw
 };
 constexpr int kNumConvOps = 4;
-constexpr int kNumConvPaths = 10;
+constexpr int kNumConvPaths = 11;
 enum class Precision : uint8_t { FP32 = 0, BF16 };
 // bf16 only for convs with at least this many input and output channels
 // (the kernels pad Cin to 32 and Cout to 16: smaller convs gain nothing).
@@ -151,6 +154,7 @@ inline const char* conv_path_name(ConvPath p) {
     case ConvPath::Bf16Avx512: return "bf16-avx512";
     case ConvPath::FusedPwDw: return "fused-pw-dw";
     case ConvPath::Winograd: return "winograd";
+    case ConvPath::FusedWinogradPw: return "fused-winograd-pw";
   }
   return "?";
 }
@@ -459,6 +463,13 @@ inline simd::Bf16Kernel bf16_kernel_for(ConvOp op, ConvPath fp32_path, const det
   return wins ? k : simd::Bf16Kernel::None;
 }
 
+// Whether a conv with this (validated) geometry, whose float32 path is
+// `fp32_path`, runs in bf16 now (the current precision and bf16 kernel).
+inline bool conv_runs_bf16(ConvOp op, ConvPath fp32_path, const detail::ConvGeom& g) {
+  return fp32_path != ConvPath::Reference && precision() == Precision::BF16 && bf16_conv_eligible(op, g) &&
+         bf16_kernel_for(op, fp32_path, g) != simd::Bf16Kernel::None;
+}
+
 // Whether a groups-1 1x1 conv2d with these channels runs in bf16 under
 // Precision::BF16 when it runs on its own.
 inline bool bf16_pointwise_runs(int64_t cin, int64_t cout) {
@@ -550,7 +561,7 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
                           const Bf16WeightCache* bf16w = nullptr) {
   ConvPath path = select_conv_path(op, g, path_policy());
   simd::Bf16Kernel kern = simd::Bf16Kernel::None;
-  if (path != ConvPath::Reference && precision() == Precision::BF16 && bf16_conv_eligible(op, g)) {
+  if (conv_runs_bf16(op, path, g)) {
     kern = bf16_kernel_for(op, path, g);
     ESM_REQUIRE(simd::bf16_kernel_available(kern), ErrorCode::Unsupported, conv_op_name(op), ": bf16 kernel ",
                 simd::bf16_kernel_name(kern), " forced, but this machine lacks it (CPU features: ",
@@ -600,6 +611,19 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
   }
 }
 
+// The geometry of a conv2d: x: [N, Cin, H, W], w: [Cout, Cin/G, KH, KW], out its output shape.
+inline ConvGeom conv2d_geom(const Shape& x, const Shape& w, const Shape& out, const Conv2dParams& p) {
+  ConvGeom g;
+  g.n = x[0], g.cin = x[1], g.cout = w[0], g.groups = p.groups;
+  g.in[1] = x[2], g.in[2] = x[3];
+  g.out[1] = out[2], g.out[2] = out[3];
+  g.k[1] = w[2], g.k[2] = w[3];
+  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  return g;
+}
+
 inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p,
                             const Bf16WeightCache* bf16w) {
   const char* op = "conv2d";
@@ -608,14 +632,7 @@ inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias
   const Shape out = conv2d_output_shape(x.shape(), w.shape(), p);
   conv_check_bias(bias, w.dim(0), op);
   require_out(y, out, op);
-  ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = w.dim(0), g.groups = p.groups;
-  g.in[1] = x.dim(2), g.in[2] = x.dim(3);
-  g.out[1] = out[2], g.out[2] = out[3];
-  g.k[1] = w.dim(2), g.k[2] = w.dim(3);
-  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const ConvGeom g = conv2d_geom(x.shape(), w.shape(), out, p);
   dispatch_conv(ConvOp::Conv2d, x, w, bias, y, g, p.act, nullptr, [&] { conv2d_ref(x, w, bias, y, p); }, bf16w);
 }
 inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p) {

@@ -688,6 +688,20 @@ inline void setup_flat_gemm(GemmConv& c, const float* A, int64_t M, int64_t K, c
   P.rw = yoff;
 }
 
+namespace detail {
+
+// act(A * X) for a flat run of `n` positions (setup_flat_gemm), on the
+// calling thread's workspace: the caller is inside a parallel region.
+inline void fused_gemm_run(const float* A, int64_t M, int64_t K, const float* X, int64_t x_len, int64_t koff_step,
+                           int64_t n, const float* bias, Activation act, float* Y, int64_t ldy, int64_t yoff) {
+  if (n <= 0) return;
+  GemmConv& c = GemmConv::workspace(3);  // this thread's, reused
+  setup_flat_gemm(c, A, M, K, X, x_len, koff_step, n, bias, act, Y, ldy, yoff);
+  run_gemm_conv(c);
+}
+
+}  // namespace detail
+
 // C[M x N] = act(bias[m] + A[M x K] * B[K x N]), all row-major with leading
 // dimensions lda, ldb and ldc = N (C contiguous). B must hold K rows of ldb
 // floats (the last row at least N). A plain SGEMM on the engine above.

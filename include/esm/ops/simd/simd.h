@@ -465,7 +465,7 @@ class Scratch {
 // The calling thread's Scratch for one use (kept between calls: no
 // allocation in steady state). Inside a parallel region each thread gets
 // its own.
-enum class ScratchUse { ConvInput, ConvWeights, TileCopy, Winograd };
+enum class ScratchUse { ConvInput, ConvWeights, TileCopy, Winograd, WinogradPost, WinogradPostWeights };
 template <ScratchUse U>
 inline Scratch& thread_scratch() {
   thread_local Scratch s;

@@ -96,6 +96,24 @@ inline bool winograd_worthwhile(const ::esm::ops::detail::ConvGeom& g) {
   return g.cin >= 8 && g.cout >= 8 && tiles >= 256;
 }
 
+// A 1x1 conv (stride 1, groups 1) that conv_winograd runs on its output
+// as each tile row of it is made, so that the Winograd conv's output y is
+// never written whole: each thread keeps one tile row (2 rows x OW x Cout
+// floats) in a buffer and runs the 1x1 conv's GEMM on it (one flat run of
+// both rows), writing z straight away:
+//   z = act(conv1x1(y, w, pad) + bias)   y: [N, C, OH, OW] -> z: [N, cout, OH + 2 pad, OW + 2 pad]
+// z's border (pad > 0: ESM's dm*.3, a 1x1 conv with padding 1) sees only
+// zeros: act(bias). Every output is the same sum in the same order as
+// conv_pointwise on the whole y computes it: the bits are the same
+// (tests/test_fused_ir.cpp).
+struct WinogradPointwise {
+  const float* w = nullptr;     // [cout, C, 1, 1]
+  const float* bias = nullptr;  // [cout] or null
+  Activation act = Activation::None;
+  int64_t cout = 0, pad = 0;
+  float* z = nullptr;
+};
+
 namespace detail {
 
 // Tiles per micro-kernel column block of the GEMM: the V and M blocks of
@@ -277,7 +295,11 @@ struct WinogradOutput {
   const WinogradPlan& p;
   const float* M;
   const float* bias;
-  float* y;  // output slice od of image n: channel co's plane [OH, OW] at y + co * OD*OH*OW
+  // Output row oy of channel co at y + co * plane + (oy - row0) * ldr: the
+  // output slice od of image n (plane OD*OH*OW, ldr OW, row0 0), or one
+  // tile row's buffer (WinogradPointwise: row0 = 2 ty).
+  float* y;
+  int64_t plane, ldr, row0;
   int64_t ty, tx0, nbt;
 
   template <Activation A>
@@ -287,8 +309,8 @@ struct WinogradOutput {
     const int64_t mstride = p.coutp * p.NB;  // floats between xi blocks of M
     for (int64_t co = 0; co < p.cout; ++co) {
       const vf b = vset(bias ? bias[co] : 0.0f);
-      float* y0 = y + (co * p.OD * p.OH + oy) * p.OW;
-      float* y1 = y0 + p.OW;
+      float* y0 = y + co * plane + (oy - row0) * ldr;
+      float* y1 = y0 + ldr;
       for (int64_t j = 0; j < nbt; j += kW) {
         const int64_t tx = tx0 + j;
         if (tx >= p.TX) break;
@@ -336,9 +358,32 @@ inline int64_t winograd_scratch_floats(const WinogradPlan& p) {
   return p.nslots * p.slot_floats + p.v_floats + p.m_floats + 64;
 }
 
-// Tile rows [ty0, ty1) of image n, on the calling thread (2-d).
+// The fused 1x1 conv of one image (WinogradPointwise): its packed weights
+// (pack_panel) and its output image.
+struct WinogradPost {
+  const ::esm::ops::simd::WinogradPointwise* pw = nullptr;
+  const float* A = nullptr;
+  float* z = nullptr;  // [cout, OH + 2 pad, OW + 2 pad] of image n
+};
+
+// Layout of a thread's tile row buffer T for the fused 1x1 conv: channel c
+// at T + c * stride, output row r (0, 1) of the tile row at r * row, row =
+// OW + 2 pad (z's row length, so that the two rows are one flat GEMM run
+// whose columns between them land in z's border, rewritten afterwards).
+inline int64_t winograd_post_row(const WinogradPlan& p, const WinogradPointwise& pw) { return p.OW + 2 * pw.pad; }
+inline int64_t winograd_post_stride(const WinogradPlan& p, const WinogradPointwise& pw) {
+  return uncrowded_stride(2 * winograd_post_row(p, pw));
+}
+inline Scratch& winograd_post_scratch() { return thread_scratch<ScratchUse::WinogradPost>(); }
+inline float* winograd_post_buffer(const WinogradPlan& p, const WinogradPointwise& pw) {
+  return winograd_post_scratch().get(static_cast<std::size_t>(p.cout * winograd_post_stride(p, pw)));
+}
+
+// Tile rows [ty0, ty1) of image n, on the calling thread (2-d). With post,
+// each tile row's two output rows go to this thread's buffer T instead of y
+// and the 1x1 conv runs on them at once, writing z's rows 2 ty + pad ...
 inline void winograd_band(const float* x, const float* U, const float* bias, float* y, const WinogradPlan& p,
-                          Activation act, int64_t ty0, int64_t ty1) {
+                          Activation act, int64_t ty0, int64_t ty1, const WinogradPost* post = nullptr) {
   float* base = winograd_scratch().get(static_cast<std::size_t>(winograd_scratch_floats(p)));
   float* slot[2] = {base, base + p.slot_floats};
   float* V = slot[1] + p.slot_floats;
@@ -349,6 +394,12 @@ inline void winograd_band(const float* x, const float* U, const float* bias, flo
     b.org[1] = 2 * pair_index;  // padded rows 2*pair_index, 2*pair_index + 1
     fill_phase_rows(x, b, dst, 0, rows);
   };
+  float* T = post ? winograd_post_buffer(p, *post->pw) : nullptr;
+  const int64_t trow = post ? winograd_post_row(p, *post->pw) : 0;
+  const int64_t tstride = post ? winograd_post_stride(p, *post->pw) : 0;
+  // The columns the output transform never writes (between and after the
+  // two rows) read zeros: their GEMM outputs land in z's border or are dropped.
+  if (T) std::memset(T, 0, sizeof(float) * static_cast<std::size_t>(p.cout * tstride));
   fill(ty0, slot[ty0 & 1]);
   for (int64_t ty = ty0; ty < ty1; ++ty) {
     fill(ty + 1, slot[(ty + 1) & 1]);
@@ -358,7 +409,17 @@ inline void winograd_band(const float* x, const float* U, const float* bias, flo
       const int64_t nbt = std::min(p.NB, p.TXr - tx0);
       winograd_input_transform(p, lo, hi, tx0, nbt, V);
       winograd_gemm(p, U, V, nbt, M);
-      with_activation(act, WinogradOutput{p, M, bias, y, ty, tx0, nbt});
+      if (post)
+        with_activation(act, WinogradOutput{p, M, bias, T, tstride, trow, 2 * ty, ty, tx0, nbt});
+      else
+        with_activation(act, WinogradOutput{p, M, bias, y, p.OH * p.OW, p.OW, 0, ty, tx0, nbt});
+    }
+    if (post) {
+      const WinogradPointwise& pw = *post->pw;
+      const int64_t nrows = std::min<int64_t>(2, p.OH - 2 * ty);
+      const int64_t zrow = p.OW + 2 * pw.pad, zplane = (p.OH + 2 * pw.pad) * zrow;
+      simd::detail::fused_gemm_run(post->A, pw.cout, p.cout, T, p.cout * tstride, tstride, (nrows - 1) * trow + p.OW,
+                                   pw.bias, pw.act, post->z, zplane, (2 * ty + pw.pad) * zrow + pw.pad);
     }
   }
 }
@@ -398,7 +459,7 @@ inline void winograd_band3d(const float* x, const float* U, const float* bias, f
         if (od < 0) continue;
         const int64_t r = ((od - p.pd) % p.KD + p.KD) % p.KD;
         winograd_gemm(p, U + r * 16 * p.ustride, V, nbt, M);
-        with_activation(act, WinogradOutput{p, M, bias, y + od * plane, ty, tx0, nbt});
+        with_activation(act, WinogradOutput{p, M, bias, y + od * plane, p.OD * plane, p.OW, 0, ty, tx0, nbt});
       }
     }
   }
@@ -411,54 +472,102 @@ inline void winograd_band3d(const float* x, const float* U, const float* bias, f
 // (OH = H + 2*pad_h - 2, OW = W + 2*pad_w - 2); conv3d: x: [N, Cin, D, H, W],
 // w: [Cout, Cin, KD, 3, 3], y: [N, Cout, OD, OH, OW] (OD = D + 2*pad_d - KD + 1).
 // bias: [Cout] or null.
+// post (2-d only): the 1x1 conv that follows, run on each tile row as it is
+// made (see WinogradPointwise); y is then not written (may be null).
 inline void conv_winograd(const float* x, const float* w, const float* bias, float* y,
-                          const ::esm::ops::detail::ConvGeom& g, Activation act) {
+                          const ::esm::ops::detail::ConvGeom& g, Activation act,
+                          const WinogradPointwise* post = nullptr) {
   ESM_CHECK(winograd_supported(g));
   const detail::WinogradPlan p = detail::winograd_plan(g);
+  ESM_CHECK(post == nullptr || (!p.three_d && post->cout > 0 && post->pad >= 0 && post->z));
   float* U = ::esm::ops::simd::detail::scratch_weights().get(static_cast<std::size_t>(detail::winograd_weight_floats(p)));
   const int64_t panels = ceil_div(p.cout, kMR);
   const int64_t in_img = p.cin * p.D * p.H * p.W, out_img = p.cout * p.OD * p.OH * p.OW;
-  const auto band_fn = p.three_d ? detail::winograd_band3d : detail::winograd_band;
+  // The fused 1x1 conv: its weights packed beside U, its output image's size.
+  const int64_t post_panels = post ? ceil_div(post->cout, kMR) : 0;
+  float* A2 = post ? thread_scratch<ScratchUse::WinogradPostWeights>().get(
+                         static_cast<std::size_t>(packed_weights_size(post->cout, p.cout)))
+                   : nullptr;
+  const int64_t z_img = post ? post->cout * (p.OH + 2 * post->pad) * (p.OW + 2 * post->pad) : 0;
+  auto pack = [&](int64_t i) {  // panel i of U, then of A2
+    if (i < panels) {
+      detail::winograd_pack_weights(w, p, U, i, i + 1);
+      return;
+    }
+    pack_panel(A2, post->cout, p.cout, i - panels, [&](int64_t m, int64_t k) { return post->w[m * p.cout + k]; });
+  };
+  auto band = [&](int64_t n, int64_t ty0, int64_t ty1) {
+    if (p.three_d) {
+      detail::winograd_band3d(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, ty1);
+      return;
+    }
+    detail::WinogradPost wp;
+    if (post) wp.pw = post, wp.A = A2, wp.z = post->z + n * z_img;
+    detail::winograd_band(x + n * in_img, U, bias, post ? nullptr : y + n * out_img, p, act, ty0, ty1,
+                          post ? &wp : nullptr);
+  };
   // Bands of tile rows: about four per thread, so that the dynamic
   // schedule evens out; each band copies one row pair more than it uses.
   const int nt = ::esm::ops::simd::detail::on_one_thread() ? 1 : num_threads();
-  const int64_t band = nt == 1 ? p.TY : std::max<int64_t>(2, ceil_div(p.TY, 4 * int64_t(nt)));
-  const int64_t nbands = ceil_div(p.TY, band), tasks = g.n * nbands;
+  const int64_t rows_per_band = nt == 1 ? p.TY : std::max<int64_t>(2, ceil_div(p.TY, 4 * int64_t(nt)));
+  const int64_t nbands = ceil_div(p.TY, rows_per_band), tasks = g.n * nbands;
   if (nt == 1) {
-    detail::winograd_pack_weights(w, p, U, 0, panels);
+    for (int64_t i = 0; i < panels + post_panels; ++i) pack(i);
     for (int64_t t = 0; t < tasks; ++t) {
-      const int64_t n = t / nbands, ty0 = (t % nbands) * band;
-      band_fn(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
+      const int64_t ty0 = (t % nbands) * rows_per_band;
+      band(t / nbands, ty0, std::min(p.TY, ty0 + rows_per_band));
     }
-    return;
-  }
-  RegionError err;  // a throw (out of memory) must not leave the region
+  } else {
+    RegionError err;  // a throw (out of memory) must not leave the region
 #if defined(_OPENMP)
 #pragma omp parallel num_threads(nt)
 #endif
-  {
-    // Every thread sizes its scratch first, whichever tasks the dynamic
-    // schedule then gives it (none, maybe), so that a repeated call
-    // allocates on no thread.
-    err.run([&] { detail::winograd_scratch().get(static_cast<std::size_t>(detail::winograd_scratch_floats(p))); });
-    // The weight panels, split between the threads (the packing of a wide
-    // layer at 1/16 took as long as its GEMM on one thread); the loop's
-    // barrier makes U whole before any band reads it.
+    {
+      // Every thread sizes its scratch first, whichever tasks the dynamic
+      // schedule then gives it (none, maybe), so that a repeated call
+      // allocates on no thread.
+      err.run([&] {
+        detail::winograd_scratch().get(static_cast<std::size_t>(detail::winograd_scratch_floats(p)));
+        if (post) detail::winograd_post_buffer(p, *post);
+      });
+      // The weight panels, split between the threads (the packing of a wide
+      // layer at 1/16 took as long as its GEMM on one thread); the loop's
+      // barrier makes U whole before any band reads it.
 #if defined(_OPENMP)
 #pragma omp for schedule(static)
 #endif
-    for (int64_t pn = 0; pn < panels; ++pn) detail::winograd_pack_weights(w, p, U, pn, pn + 1);
+      for (int64_t i = 0; i < panels + post_panels; ++i) pack(i);
 #if defined(_OPENMP)
 #pragma omp for schedule(dynamic, 1) nowait  // the region's end is the barrier
 #endif
-    for (int64_t t = 0; t < tasks; ++t) {
-      err.run([&] {
-        const int64_t n = t / nbands, ty0 = (t % nbands) * band;
-        band_fn(x + n * in_img, U, bias, y + n * out_img, p, act, ty0, std::min(p.TY, ty0 + band));
-      });
+      for (int64_t t = 0; t < tasks; ++t) {
+        err.run([&] {
+          const int64_t ty0 = (t % nbands) * rows_per_band;
+          band(t / nbands, ty0, std::min(p.TY, ty0 + rows_per_band));
+        });
+      }
     }
+    err.rethrow();
   }
-  err.rethrow();
+  if (!post) return;
+  // z's border, where the 1x1 conv sees only zero padding: act(bias), as
+  // conv_pointwise writes it (this also replaces the values the flat GEMM
+  // runs left in the border columns between two rows).
+  const int64_t pad = post->pad, ZH = p.OH + 2 * pad, ZW = p.OW + 2 * pad;
+  for (int64_t n = 0; n < g.n; ++n)
+    for (int64_t co = 0; co < post->cout; ++co) {
+      const float v = apply_activation(post->act, post->bias ? post->bias[co] : 0.0f);
+      float* zp = post->z + n * z_img + co * ZH * ZW;
+      for (int64_t r = 0; r < ZH; ++r) {
+        float* zr = zp + r * ZW;
+        if (r < pad || r >= pad + p.OH) {
+          std::fill(zr, zr + ZW, v);
+        } else {
+          std::fill(zr, zr + pad, v);
+          std::fill(zr + pad + p.OW, zr + ZW, v);
+        }
+      }
+    }
 }
 
 }  // namespace simd
