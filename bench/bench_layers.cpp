@@ -132,7 +132,10 @@ double bf16_peak_gflops(simd::Bf16Kernel k, int threads) {
   return best;
 }
 
-enum class Kind { C2, DW, CT2, C3, CT3 };
+// PAIR: a 3x3 stride-1 conv and the 1x1 conv after it (cout -> cout, padding
+// pad_b), as ESM's dm*.2 + dm*.3 run: fused where ops::conv3x3_conv1x1_fusable
+// allows, which the path column shows.
+enum class Kind { C2, DW, CT2, C3, CT3, PAIR };
 
 struct Layer {
   const char* variants;  // which variants run it: "SML", "ML", "L", ...
@@ -142,6 +145,7 @@ struct Layer {
   std::vector<int64_t> in;  // (h, w) or (d, h, w)
   int k, stride, pad;
   Activation act;
+  int pad_b = 0;  // PAIR: the 1x1 conv's padding
 };
 
 const Activation GE = Activation::GELU, SI = Activation::SiLU, R6 = Activation::ReLU6, RE = Activation::ReLU,
@@ -161,7 +165,9 @@ std::vector<Layer> esmstereo_layers() {
       {"SML", "bb.b1.1 dw3 144 @1/4", Kind::DW, 144, 144, {96, 312}, 3, 1, 1, R6},
       {"SML", "bb.b1.1 pwl 144->24 @1/4", Kind::C2, 144, 24, {96, 312}, 1, 1, 0, NO},
       {"ML", "bb.b2.0 dw5 s2 144 @1/4", Kind::DW, 144, 144, {96, 312}, 5, 2, 2, SI},
-      {"ML", "bb.b2.1 pw 48->288 @1/8", Kind::C2, 48, 288, {48, 156}, 1, 1, 0, SI},
+      // (the network runs this 48->288 expansion as two 48->144 halves, each
+      // followed by its depthwise conv: Backbone::expand_depthwise)
+      {"ML", "bb.b2.1 pw 48->144 (x2) @1/8", Kind::C2, 48, 144, {48, 156}, 1, 1, 0, SI},
       {"ML", "bb.b2.1 dw5 288 @1/8", Kind::DW, 288, 288, {48, 156}, 5, 1, 2, SI},
       {"ML", "bb.b2.1 pwl 288->48 @1/8", Kind::C2, 288, 48, {48, 156}, 1, 1, 0, NO},
       {"S", "bb.S.b2.1 pw 32->192 @1/8", Kind::C2, 32, 192, {48, 156}, 1, 1, 0, R6},
@@ -213,7 +219,7 @@ std::vector<Layer> esmstereo_layers() {
       // ESM refinement, L's last step (1/2 -> 1/1) and its up_refinement at 1/1.
       {"L", "L.esm4.dm.0 1->32 5x5 p1 @1/2", Kind::C2, 1, 32, {192, 624}, 5, 1, 1, GE},
       {"L", "L.esm4.dm.1 32->32 @1/2", Kind::C2, 32, 32, {190, 622}, 3, 1, 1, GE},
-      {"L", "L.esm4.dm.3 32->32 1x1 p1 @1/2", Kind::C2, 32, 32, {190, 622}, 1, 1, 1, GE},
+      {"L", "L.esm4.dm.2+3 32->32, 1x1 p1 @1/2", Kind::PAIR, 32, 32, {190, 622}, 3, 1, 1, GE, 1},
       {"L", "L.esm4.spx.0 64->32 @1/2", Kind::C2, 64, 32, {192, 624}, 3, 1, 1, GE},
       {"L", "L.esm4.spx.1 32->16 @1/2", Kind::C2, 32, 16, {192, 624}, 3, 1, 1, GE},
       {"L", "L.esm4.upsampling 16->64 1x1 @1/2", Kind::C2, 16, 64, {192, 624}, 1, 1, 0, NO},
@@ -247,6 +253,10 @@ struct Prepared {
   Tensor x, w, b, y;
   int64_t macs = 0;
   std::function<void()> run;
+  // PAIR: the 3x3 conv alone, and the 1x1 conv's MACs (the table reports
+  // the 1x1 conv's share as the pair's time minus the 3x3 conv's).
+  std::function<void()> run_first;
+  int64_t macs_second = 0;
 };
 
 Prepared prepare(const Layer& L) {
@@ -279,6 +289,31 @@ Prepared prepare(const Layer& L) {
       P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p, cache]() mutable {
         ops::detail::conv2d_dispatch(x, w, &b, y, p, cache.get());
       };
+      break;
+    }
+    case Kind::PAIR: {
+      ops::Conv2dParams pa, pb;
+      pa.pad_h = pa.pad_w = L.pad;
+      pa.act = L.act;
+      pb.pad_h = pb.pad_w = L.pad_b;
+      pb.act = L.act;
+      const Shape mid = ops::conv2d_output_shape(xs, ws, pa);
+      const Tensor wb = random_tensor(Shape{L.cout, L.cout, 1, 1}, 4, 1.0f / std::sqrt(float(L.cout)));
+      const Tensor bb = random_tensor(Shape{L.cout}, 5, 0.25f);
+      ys = ops::conv2d_output_shape(mid, wb.shape(), pb);
+      P.y = Tensor::zeros(ys);
+      Tensor h = Tensor::zeros(mid);
+      P.run = [x = P.x, w = P.w, b = P.b, y = P.y, h, wb, bb, pa, pb]() mutable {
+        if (ops::conv3x3_conv1x1_fusable(x.shape(), w.shape(), pa, wb.shape(), pb)) {
+          ops::fused_conv3x3_conv1x1(x, w, &b, pa, wb, &bb, pb, y);
+        } else {
+          ops::conv2d(x, w, &b, h, pa);
+          ops::conv2d(h, wb, &bb, y, pb);
+        }
+      };
+      P.run_first = [x = P.x, w = P.w, b = P.b, h, pa]() mutable { ops::conv2d(x, w, &b, h, pa); };
+      P.macs_second = ys.numel() * L.cout;
+      P.macs = mid.numel() * L.cin * kk + P.macs_second;
       break;
     }
     case Kind::CT2: {
@@ -315,7 +350,9 @@ Prepared prepare(const Layer& L) {
       break;
     }
   }
-  if (tr) P.macs = xs.numel() * (L.cout / groups) * kk;
+  if (L.kind == Kind::PAIR) {
+    // set above
+  } else if (tr) P.macs = xs.numel() * (L.cout / groups) * kk;
   else P.macs = ys.numel() * (L.cin / groups) * kk;
   return P;
 }
@@ -569,6 +606,20 @@ int main(int argc, char** argv) {
                 100.0 * gflop / s.mn / peak, refbuf, spbuf);
     std::fflush(stdout);
     if ((L.kind == Kind::C2 || L.kind == Kind::C3) && L.cin >= 32 && L.cout >= 32) dense32.emplace_back(L.name, gflop / s.mn);
+    if (P.run_first) {
+      // The 1x1 conv of a pair: what it adds to the 3x3 conv's time (best
+      // times, the 3x3 conv alone timed right after the pair). It counts
+      // among the dense convs; the 3x3 conv is its own row elsewhere.
+      P.run_first();
+      const Stats f = time_runs(P.run_first, r);
+      const double g2 = 2.0 * double(P.macs_second) * 1e-9, dt = s.mn - f.mn;
+      const double gfs = dt > 0 ? g2 / dt : 1e30;
+      std::printf("  %-36s %-4s %-16s %7.3f  the 3x3 conv alone: min %.0f us; the pair adds %.0f us: %.1f GF/s, "
+                  "%.0f%%\n",
+                  "(its 1x1 conv, in the pair)", L.variants, "", g2, f.mn * 1e6, dt * 1e6, dt > 0 ? gfs : 0.0,
+                  dt > 0 ? 100.0 * gfs / peak : 0.0);
+      if (L.cin >= 32 && L.cout >= 32) dense32.emplace_back(L.name + " (the 1x1 conv)", gfs);
+    }
   }
   const double peak_after = fma_peak_gflops(threads);
   std::printf("FMA peak re-measured after the table: %.1f GFLOP/s on %d thread(s)%s\n", peak_after, threads,
