@@ -612,13 +612,14 @@ int main(int argc, char** argv) {
       // among the dense convs; the 3x3 conv is its own row elsewhere.
       P.run_first();
       const Stats f = time_runs(P.run_first, r);
+      // (a difference under 1% of the pair's time is timing noise: not counted)
       const double g2 = 2.0 * double(P.macs_second) * 1e-9, dt = s.mn - f.mn;
-      const double gfs = dt > 0 ? g2 / dt : 1e30;
+      const bool resolved = dt > 0.01 * s.mn;
+      const double gfs = resolved ? g2 / dt : 0.0;
       std::printf("  %-36s %-4s %-16s %7.3f  the 3x3 conv alone: min %.0f us; the pair adds %.0f us: %.1f GF/s, "
                   "%.0f%%\n",
-                  "(its 1x1 conv, in the pair)", L.variants, "", g2, f.mn * 1e6, dt * 1e6, dt > 0 ? gfs : 0.0,
-                  dt > 0 ? 100.0 * gfs / peak : 0.0);
-      if (L.cin >= 32 && L.cout >= 32) dense32.emplace_back(L.name + " (the 1x1 conv)", gfs);
+                  "(its 1x1 conv, in the pair)", L.variants, "", g2, f.mn * 1e6, dt * 1e6, gfs, 100.0 * gfs / peak);
+      if (resolved && L.cin >= 32 && L.cout >= 32) dense32.emplace_back(L.name + " (the 1x1 conv)", gfs);
     }
   }
   const double peak_after = fma_peak_gflops(threads);

@@ -355,6 +355,11 @@ TEST_CASE("fused 3x3 + 1x1 convs: bit-identical to the separate fast paths, clos
       {1, 32, 32, 32, 95, 311, 1, 1, ge, ge, true},   // many tile rows per thread, W not a multiple of kNR
       {1, 8, 8, 8, 3, 3, 1, 1, ge, ge, true},         // one tile row, one tile
       {1, 16, 16, 16, 32, 64, 1, 0, ge, ge, true},    // y's planes a multiple of 4 KiB (rows_crowd_l1)
+      // two images with biases, 3x3 padding 2, 12 channels between (not a
+      // multiple of the micro-tile's rows), 18 and 6 outputs (partial weight
+      // panels of 2 rows on every SIMD width), odd rows
+      {2, 12, 12, 18, 21, 37, 2, 1, ge, si, true},
+      {1, 8, 20, 6, 9, 200, 1, 1, ge, ge, true},
   };
   uint64_t seed = 900;
   for (int threads : {1, 2}) {

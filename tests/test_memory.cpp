@@ -319,6 +319,41 @@ TEST_CASE("memory: the Winograd conv runs allocation-free after the first call")
   }
 }
 
+// The fused 3x3 + 1x1 pair (simd::WinogradPointwise): the same, for the
+// 1x1 conv's per-thread buffer and its GEMM's storage, with an odd number
+// of rows (a last tile row of one row, whose GEMM run is planned apart).
+TEST_CASE("memory: the fused 3x3 + 1x1 pair runs allocation-free after the first call") {
+  const int64_t H = 91, W = 100;
+  const esm::Tensor x = pattern_tensor({1, 16, H, W}, 41), w = pattern_tensor({24, 16, 3, 3}, 42);
+  const esm::Tensor b = pattern_tensor({24}, 43), w2 = pattern_tensor({20, 24, 1, 1}, 44), b2 = pattern_tensor({20}, 45);
+  esm::ops::detail::ConvGeom g;
+  g.n = 1, g.cin = 16, g.cout = 24;
+  g.in[1] = g.out[1] = H, g.in[2] = g.out[2] = W;
+  g.k[1] = g.k[2] = 3, g.pad[1] = g.pad[2] = 1;
+  esm::Tensor z = esm::Tensor::zeros({1, 20, H + 2, W + 2});
+  esm::ops::simd::WinogradPointwise post;
+  post.w = w2.data<float>(), post.bias = b2.data<float>(), post.act = esm::Activation::GELU;
+  post.cout = 20, post.pad = 1, post.z = z.data<float>();
+  long first = -1, later = -1;
+  esm::Tensor again;
+  std::thread t([&] {  // a fresh thread, with a fresh team of two
+    esm::set_num_threads(2);
+    auto run = [&] {
+      esm::ops::simd::conv_winograd(x.data<float>(), w.data<float>(), b.data<float>(), nullptr, g,
+                                    esm::Activation::GELU, &post);
+    };
+    first = allocations_of(run);
+    again = z.clone();
+    later = allocations_of([&] {
+      for (int i = 0; i < 4; ++i) run();
+    });
+  });
+  t.join();
+  CHECK(first > 0);
+  CHECK(later == 0);
+  CHECK(bit_identical(z, again));
+}
+
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {
   const esm::Tensor left = pattern_tensor({1, 3, 128, 192}, 1), right = pattern_tensor({1, 3, 128, 192}, 2);
   for (const esm_test::Variant6& v : esm_test::kVariants) {

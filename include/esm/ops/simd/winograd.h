@@ -59,6 +59,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <initializer_list>
 
 namespace esm {
 namespace ops {
@@ -379,6 +380,22 @@ inline float* winograd_post_buffer(const WinogradPlan& p, const WinogradPointwis
   return winograd_post_scratch().get(static_cast<std::size_t>(p.cout * winograd_post_stride(p, pw)));
 }
 
+// Sizes this thread's storage for the fused 1x1 conv (T, and the GEMM
+// engine's workspace, plan and tile copy for both run lengths: two rows,
+// and one for the last tile row when OH is odd, which can plan more
+// tasks), so that a thread of a team allocates on no later call, whichever
+// tile rows the dynamic schedule gives it.
+inline void winograd_post_reserve(const WinogradPlan& p, const WinogradPointwise& pw, const float* A) {
+  float* T = winograd_post_buffer(p, pw);
+  const int64_t trow = winograd_post_row(p, pw), tstride = winograd_post_stride(p, pw);
+  const int64_t zplane = (p.OH + 2 * pw.pad) * trow;
+  for (const int64_t n : {trow + p.OW, p.OW}) {
+    GemmConv& c = GemmConv::workspace(3);
+    setup_flat_gemm(c, A, pw.cout, p.cout, T, p.cout * tstride, tstride, n, pw.bias, pw.act, pw.z, zplane, pw.pad);
+    reserve_gemm_conv(c);
+  }
+}
+
 // Tile rows [ty0, ty1) of image n, on the calling thread (2-d). With post,
 // each tile row's two output rows go to this thread's buffer T instead of y
 // and the 1x1 conv runs on them at once, writing z's rows 2 ty + pad ...
@@ -528,7 +545,7 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
       // allocates on no thread.
       err.run([&] {
         detail::winograd_scratch().get(static_cast<std::size_t>(detail::winograd_scratch_floats(p)));
-        if (post) detail::winograd_post_buffer(p, *post);
+        if (post) detail::winograd_post_reserve(p, *post, A2);
       });
       // The weight panels, split between the threads (the packing of a wide
       // layer at 1/16 took as long as its GEMM on one thread); the loop's
