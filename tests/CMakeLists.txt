@@ -34,9 +34,12 @@ file(GLOB _esm_tests CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp")
 option(ESM_TEST_UNITY "Compile the test files in a few unity groups (see tests/CMakeLists.txt)" ON)
 set(_esm_standalone test_memory test_cuda_cli)
 # ops: the operator tests (scripts/cross_arm64.sh runs this group under qemu);
-# tools: the tests that run the tools (built first); model: all the others.
+# model: all the others, with the tests that run the tools (which are then
+# built before it). Two groups, not three: a group's compile time is mostly
+# the kernels it instantiates, not its test code (under ASan + UBSan the
+# 3-file tools group took 674 s, the 12-file model group 635 s), so the
+# tools' tests, once a group of their own, ride along with the model's.
 set(_esm_group_ops test_core test_ops_conv test_ops_fast test_ops_fast_misc test_ops_misc)
-set(_esm_group_tools test_cli test_hostile test_eval)
 
 function(esm_add_ctest name target)
   add_test(NAME ${name} COMMAND ${target} ${ARGN} WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
@@ -48,7 +51,7 @@ function(esm_add_ctest name target)
   endif()
 endfunction()
 
-set(_esm_groups ops model tools)
+set(_esm_groups ops model)
 foreach(g ${_esm_groups})
   set(_esm_members_${g})
 endforeach()
@@ -56,8 +59,6 @@ foreach(src ${_esm_tests})
   get_filename_component(name ${src} NAME_WE)
   if(name IN_LIST _esm_group_ops)
     set(g ops)
-  elseif(name IN_LIST _esm_group_tools)
-    set(g tools)
   else()
     set(g model)
   endif()
