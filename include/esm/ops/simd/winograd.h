@@ -398,7 +398,8 @@ inline void winograd_post_reserve(const WinogradPlan& p, const WinogradPointwise
 
 // Tile rows [ty0, ty1) of image n, on the calling thread (2-d). With post,
 // each tile row's two output rows go to this thread's buffer T instead of y
-// and the 1x1 conv runs on them at once, writing z's rows 2 ty + pad ...
+// and the 1x1 conv runs on them at once, writing z's rows 2 ty + pad and
+// 2 ty + pad + 1 (their interior columns; the border is the caller's).
 inline void winograd_band(const float* x, const float* U, const float* bias, float* y, const WinogradPlan& p,
                           Activation act, int64_t ty0, int64_t ty1, const WinogradPost* post = nullptr) {
   float* base = winograd_scratch().get(static_cast<std::size_t>(winograd_scratch_floats(p)));
