@@ -448,6 +448,11 @@ TEST_CASE("fused 3x3 + 1x1 convs: when the dispatcher fuses, and the errors") {
   const Tensor bad_bias = random_tensor(Shape{31}, 13);
   Tensor z = Tensor::zeros(pair_out_shape(d));
   CHECK_THROWS_AS(ops::fused_conv3x3_conv1x1(d.x, d.wa, &bad_bias, d.a, d.wb, &d.bb, d.b, z), esm::Error);
+  // z == x: same shape when the 3x3 conv keeps the size and the 1x1 has no padding
+  PairData same = make_pair(PairCase{1, 16, 16, 16, 20, 30, 1, 0, Activation::GELU, Activation::GELU, true}, 15);
+  Tensor x_as_z = same.x;
+  CHECK_THROWS_WITH_AS(ops::fused_conv3x3_conv1x1(same.x, same.wa, &same.ba, same.a, same.wb, &same.bb, same.b, x_as_z),
+                       doctest::Contains("must not alias"), esm::Error);
   PairData mismatch = d;
   mismatch.wb = random_tensor(Shape{32, 16, 1, 1}, 14);
   CHECK_THROWS_AS(ops::fused_conv3x3_conv1x1(mismatch.x, mismatch.wa, nullptr, mismatch.a, mismatch.wb, nullptr,

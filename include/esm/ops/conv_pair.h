@@ -27,6 +27,7 @@
 
 #include <chrono>
 #include <cstdint>
+#include <initializer_list>
 
 namespace esm {
 namespace ops {
@@ -71,8 +72,9 @@ inline bool conv3x3_conv1x1_fusable(const Shape& x, const Shape& w_a, const Conv
 }
 
 // z = act_b(conv1x1(act_a(conv3x3(x) + b_a)) + b_b) by the fused kernel;
-// z preallocated with its shape (see the header), biases [C] / [Cout] or
-// null. Throws esm::Error on bad shapes, and ErrorCode::Unsupported for a
+// z preallocated with its shape (see the header), not overlapping x or the
+// weights (z == x, possible when the shapes agree, is refused), biases
+// [C] / [Cout] or null. Throws esm::Error on bad shapes, and ErrorCode::Unsupported for a
 // pair the fused kernel does not compute (conv3x3_conv1x1_fusable's
 // geometry test). It does not consult the policy: callers ask
 // conv3x3_conv1x1_fusable first.
@@ -93,6 +95,9 @@ inline void fused_conv3x3_conv1x1(const Tensor& x, const Tensor& w_a, const Tens
   detail::conv_check_bias(b_a, w_a.dim(0), op);
   detail::conv_check_bias(b_b, w_b.dim(0), op);
   require_out(z, zs, op);
+  for (const Tensor* t : {&x, &w_a, &w_b})
+    ESM_REQUIRE(t->data<float>() != z.data<float>() || z.numel() == 0, ErrorCode::InvalidArgument, op,
+                ": z must not alias its inputs (the 3x3 conv reads x while the 1x1 conv writes z)");
   const ConvTraceFn trace = detail::dispatch_state().trace.load();
   std::chrono::steady_clock::time_point t0;
   if (trace) t0 = std::chrono::steady_clock::now();
