@@ -205,7 +205,8 @@ inline int& thread_fusion_override() {  // -1: none
   thread_local int f = -1;
   return f;
 }
-// ESM_FUSION=0 (or off, no) turns the fused block paths off; anything else or unset: on.
+// ESM_FUSION=0 (or off, no) turns the fused paths off (the backbone's blocks,
+// ops/inverted_residual.h; the ESM 3x3 + 1x1 pair, ops/conv_pair.h); anything else or unset: on.
 // An on/off switch from the environment variable `name`: "1", "on", "yes"
 // switch it on, "0", "off", "no" off; unset or anything else: default_on.
 inline bool env_switch(const char* name, bool default_on) {
