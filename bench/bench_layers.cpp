@@ -350,10 +350,8 @@ Prepared prepare(const Layer& L) {
       break;
     }
   }
-  if (L.kind == Kind::PAIR) {
-    // set above
-  } else if (tr) P.macs = xs.numel() * (L.cout / groups) * kk;
-  else P.macs = ys.numel() * (L.cin / groups) * kk;
+  if (L.kind != Kind::PAIR)  // (a pair's MACs are both convs', set above)
+    P.macs = tr ? xs.numel() * (L.cout / groups) * kk : ys.numel() * (L.cin / groups) * kk;
   return P;
 }
 

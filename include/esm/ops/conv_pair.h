@@ -88,9 +88,7 @@ inline void fused_conv3x3_conv1x1(const Tensor& x, const Tensor& w_a, const Tens
   const Shape ys = conv2d_output_shape(x.shape(), w_a.shape(), a);
   const Shape zs = conv2d_output_shape(ys, w_b.shape(), b);
   detail::ConvGeom ga, gb;
-  ESM_REQUIRE(detail::conv_pair_geoms(x.shape(), w_a.shape(), a, w_b.shape(), b, ga, gb) &&
-                  simd::winograd_supported(ga),
-              ErrorCode::Unsupported, op, ": w_a ", w_a.shape().str(), " and w_b ", w_b.shape().str(),
+  ESM_REQUIRE(detail::conv_pair_geoms(x.shape(), w_a.shape(), a, w_b.shape(), b, ga, gb), ErrorCode::Unsupported, op, ": w_a ", w_a.shape().str(), " and w_b ", w_b.shape().str(),
               " are not a 3x3 stride-1 conv and a 1x1 stride-1 conv (groups 1, dilation 1, equal padding of the 1x1)");
   detail::conv_check_bias(b_a, w_a.dim(0), op);
   detail::conv_check_bias(b_b, w_b.dim(0), op);

@@ -242,6 +242,24 @@ inline bool on_one_thread() { return num_threads() <= 1 || in_parallel(); }
 inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
                                   int64_t cout, int64_t P, Activation act);
 
+// The border of one output plane [out0, out1, out2] of a padded 1x1 conv:
+// every position outside the input's window [pad, pad + in) per dim, where
+// the kernel sees only zeros, is set to v (= act(bias)).
+inline void fill_pointwise_border(float* yp, const int64_t out[3], const int64_t pad[3], const int64_t in[3],
+                                  float v) {
+  for (int64_t od = 0; od < out[0]; ++od)
+    for (int64_t oh = 0; oh < out[1]; ++oh) {
+      float* yr = yp + (od * out[1] + oh) * out[2];
+      const bool inside = od >= pad[0] && od < pad[0] + in[0] && oh >= pad[1] && oh < pad[1] + in[1];
+      if (!inside) {
+        std::fill(yr, yr + out[2], v);
+      } else {
+        std::fill(yr, yr + pad[2], v);
+        std::fill(yr + pad[2] + in[2], yr + out[2], v);
+      }
+    }
+}
+
 // 1x1(x1) kernel, stride 1: a plain GEMM per image and group on x as it is
 // (no copy). With padding (ESM's dm*.3: 1x1 pad 1) the GEMM writes the
 // interior and the border, where the kernel only sees zeros, is act(bias).
@@ -300,19 +318,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
     // Border of output plane (n, co): act(bias).
     i -= G * panels;
     const int64_t co = i % g.cout;
-    const float v = apply_activation(act, bias ? bias[co] : 0.0f);
-    float* yp = y + i * OD * OH * OW;
-    for (int64_t od = 0; od < OD; ++od)
-      for (int64_t oh = 0; oh < OH; ++oh) {
-        float* yr = yp + (od * OH + oh) * OW;
-        const bool inside = od >= g.pad[0] && od < g.pad[0] + g.in[0] && oh >= g.pad[1] && oh < g.pad[1] + g.in[1];
-        if (!inside) {
-          std::fill(yr, yr + OW, v);
-        } else {
-          std::fill(yr, yr + g.pad[2], v);
-          std::fill(yr + g.pad[2] + g.in[2], yr + OW, v);
-        }
-      }
+    fill_pointwise_border(y + i * OD * OH * OW, g.out, g.pad, g.in, apply_activation(act, bias ? bias[co] : 0.0f));
   });
 }
 

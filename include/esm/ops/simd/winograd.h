@@ -432,12 +432,11 @@ inline void winograd_band(const float* x, const float* U, const float* bias, flo
       else
         with_activation(act, WinogradOutput{p, M, bias, y, p.OH * p.OW, p.OW, 0, ty, tx0, nbt});
     }
-    if (post) {
+    if (post) {  // trow is z's row length too
       const WinogradPointwise& pw = *post->pw;
       const int64_t nrows = std::min<int64_t>(2, p.OH - 2 * ty);
-      const int64_t zrow = p.OW + 2 * pw.pad, zplane = (p.OH + 2 * pw.pad) * zrow;
       simd::detail::fused_gemm_run(post->A, pw.cout, p.cout, T, p.cout * tstride, tstride, (nrows - 1) * trow + p.OW,
-                                   pw.bias, pw.act, post->z, zplane, (2 * ty + pw.pad) * zrow + pw.pad);
+                                   pw.bias, pw.act, post->z, (p.OH + 2 * pw.pad) * trow, (2 * ty + pw.pad) * trow + pw.pad);
     }
   }
 }
@@ -571,21 +570,12 @@ inline void conv_winograd(const float* x, const float* w, const float* bias, flo
   // z's border, where the 1x1 conv sees only zero padding: act(bias), as
   // conv_pointwise writes it (this also replaces the values the flat GEMM
   // runs left in the border columns between two rows).
-  const int64_t pad = post->pad, ZH = p.OH + 2 * pad, ZW = p.OW + 2 * pad;
+  const int64_t zout[3] = {1, p.OH + 2 * post->pad, p.OW + 2 * post->pad}, zpad[3] = {0, post->pad, post->pad};
+  const int64_t zin[3] = {1, p.OH, p.OW};
   for (int64_t n = 0; n < g.n; ++n)
-    for (int64_t co = 0; co < post->cout; ++co) {
-      const float v = apply_activation(post->act, post->bias ? post->bias[co] : 0.0f);
-      float* zp = post->z + n * z_img + co * ZH * ZW;
-      for (int64_t r = 0; r < ZH; ++r) {
-        float* zr = zp + r * ZW;
-        if (r < pad || r >= pad + p.OH) {
-          std::fill(zr, zr + ZW, v);
-        } else {
-          std::fill(zr, zr + pad, v);
-          std::fill(zr + pad + p.OW, zr + ZW, v);
-        }
-      }
-    }
+    for (int64_t co = 0; co < post->cout; ++co)
+      fill_pointwise_border(post->z + n * z_img + co * zout[1] * zout[2], zout, zpad, zin,
+                            apply_activation(post->act, post->bias ? post->bias[co] : 0.0f));
 }
 
 }  // namespace simd
