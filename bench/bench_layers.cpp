@@ -146,6 +146,11 @@ struct Layer {
   int k, stride, pad;
   Activation act;
   int pad_b = 0;  // PAIR: the 1x1 conv's padding
+  // C2 / C3 1x1 convs of a concatenation: the channels of its parts. Run as
+  // the model runs them (model::conv_of_cat_forward): on the parts where
+  // ops::conv1x1_of_cat_fusable allows (path pointwise-cat), else the
+  // concatenation made and then the conv, both timed.
+  std::vector<int64_t> parts = {};
 };
 
 const Activation GE = Activation::GELU, SI = Activation::SiLU, R6 = Activation::ReLU6, RE = Activation::ReLU,
@@ -211,7 +216,7 @@ std::vector<Layer> esmstereo_layers() {
       {"L", "L.agg.conv2.1 c3 40->40 12x24x78", Kind::C3, 40, 40, {12, 24, 78}, 3, 1, 1, GE},
       {"L", "L.agg.conv3.1 c3 72->72 6x12x39", Kind::C3, 72, 72, {6, 12, 39}, 3, 1, 1, GE},
       {"L", "L.agg.conv3_up ct3 72->40 @6x12x39", Kind::CT3, 72, 40, {6, 12, 39}, 4, 2, 1, GE},
-      {"L", "L.agg.agg_0.0 c3 1x1 80->40", Kind::C3, 80, 40, {12, 24, 78}, 1, 1, 0, GE},
+      {"L", "L.agg.agg_0.0 c3 1x1 80->40", Kind::C3, 80, 40, {12, 24, 78}, 1, 1, 0, GE, 0, {40, 40}},
       {"L", "L.agg.conv2_up ct3 40->24 @12x24x78", Kind::CT3, 40, 24, {12, 24, 78}, 4, 2, 1, GE},
       {"L", "L.agg.conv1_up ct3 24->1 @24x48x156", Kind::CT3, 24, 1, {24, 48, 156}, 4, 2, 1, NO},
       {"M", "M.group_stem c3 32->8 24x48x156", Kind::C3, 32, 8, {24, 48, 156}, 3, 1, 1, GE},
@@ -226,7 +231,7 @@ std::vector<Layer> esmstereo_layers() {
       {"L", "L.esm4.tail 16->1 @1/1", Kind::C2, 16, 1, {384, 1248}, 3, 1, 1, NO},
       {"L", "L.ref4.conv1.0 1->32 s2 @1/1", Kind::C2, 1, 32, {384, 1248}, 3, 2, 1, GE},
       {"L", "L.ref4.conv1.1 32->32 @1/2", Kind::C2, 32, 32, {192, 624}, 3, 1, 1, GE},
-      {"L", "L.ref4.agg_1.0 96->32 1x1 @1/2", Kind::C2, 96, 32, {192, 624}, 1, 1, 0, GE},
+      {"L", "L.ref4.agg_1.0 96->32 1x1 @1/2", Kind::C2, 96, 32, {192, 624}, 1, 1, 0, GE, 0, {32, 32, 32}},
       {"L", "L.ref4.conv3_up ct4 32->32 @1/8", Kind::CT2, 32, 32, {48, 156}, 4, 2, 1, GE},
       {"L", "L.ref4.conv1_up ct4 32->1 @1/2", Kind::CT2, 32, 1, {192, 624}, 4, 2, 1, NO},
       // ShuffleMixer blocks of the first ESM step (L at 1/4).
@@ -349,6 +354,25 @@ Prepared prepare(const Layer& L) {
       P.run = [x = P.x, w = P.w, b = P.b, y = P.y, p]() mutable { ops::conv_transpose3d(x, w, &b, y, p); };
       break;
     }
+  }
+  if (!L.parts.empty()) {  // a 1x1 conv of a concatenation: the parts, and the conv run as the model runs it
+    std::vector<Tensor> xp;
+    Shape ps = xs;
+    for (std::size_t i = 0; i < L.parts.size(); ++i) {
+      ps[1] = L.parts[i];
+      xp.push_back(random_tensor(ps, 10 + i, 1.0f));
+    }
+    auto conv = P.run;  // the conv on P.x, which holds the concatenation
+    ops::ConvOfCatParams cp;
+    cp.act = L.act;
+    P.run = [xp, x = P.x, w = P.w, b = P.b, y = P.y, cp, conv]() mutable {
+      if (ops::conv1x1_of_cat_fusable(xp.data(), xp.size(), w.shape())) {
+        ops::conv1x1_of_cat(xp.data(), xp.size(), w, &b, y, cp);
+      } else {
+        ops::concat(xp.data(), xp.size(), x);
+        conv();
+      }
+    };
   }
   if (L.kind != Kind::PAIR)  // (a pair's MACs are both convs', set above)
     P.macs = tr ? xs.numel() * (L.cout / groups) * kk : ys.numel() * (L.cin / groups) * kk;

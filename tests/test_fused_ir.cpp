@@ -1,6 +1,7 @@
 // The fused inverted-residual path (esm/ops/inverted_residual.h,
-// esm/ops/simd/fused_ir.h), and the fused 3x3 + 1x1 pair (esm/ops/conv_pair.h,
-// at the end), against the separate convs they replace:
+// esm/ops/simd/fused_ir.h), the fused 3x3 + 1x1 pair (esm/ops/conv_pair.h)
+// and the 1x1 conv of a concatenation (esm/ops/conv_cat.h, at the end),
+// against the separate ops they replace:
 //   * bit-identical to the unfused fast paths (pointwise GEMM, depthwise,
 //     add_inplace), which are themselves tested against the reference in
 //     test_ops_fast.cpp: over strides 1/2, kernels 3/5/7, odd widths, tiny
@@ -264,6 +265,9 @@ TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
     CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) > 0);
     // L's dm4x.2 + dm4x.3 (32 x 126 x 350 floats between them at 704 x 256)
     if (std::string(run.name)[0] == 'L') CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedWinogradPw) > 0);
+    // the refinements' and the 3-d aggregation's 1x1 convs of concatenations (ops/conv_cat.h)
+    CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::PointwiseCat) > 0);
+    CHECK(ops::conv_path_count(ops::ConvOp::Conv3d, ops::ConvPath::PointwiseCat) > 0);
     esm::Disparity plain_d;
     {
       ops::ScopedFusion off(false);
@@ -271,6 +275,8 @@ TEST_CASE("fused IR block: the models give the unfused disparity bit for bit") {
       plain_d = m.infer(l, r);
       CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedPwDw) == 0);
       CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::FusedWinogradPw) == 0);
+      CHECK(ops::conv_path_count(ops::ConvOp::Conv2d, ops::ConvPath::PointwiseCat) == 0);
+      CHECK(ops::conv_path_count(ops::ConvOp::Conv3d, ops::ConvPath::PointwiseCat) == 0);
     }
     REQUIRE(fused_d.values.size() == plain_d.values.size());
     CHECK(fused_d.values == plain_d.values);
@@ -461,4 +467,187 @@ TEST_CASE("fused 3x3 + 1x1 convs: when the dispatcher fuses, and the errors") {
   // The large case itself: the same bits as the separate fast paths.
   const Tensor f = pair_fused(k, d);
   CHECK(bit_equal(f, pair_separate(k, d, false)));
+}
+
+// ---------------------------------------------------------------------------
+// A 1x1 conv of a channel concatenation, on the parts (ops/conv_cat.h,
+// simd::conv_pointwise_rows): bit-identical to the Pointwise path on the
+// made concatenation, within the fast-path tolerance of the reference, on 1
+// and 2 threads, 2-d and 3-d; the rule; the errors.
+
+namespace {
+
+struct CatCase {
+  std::vector<int64_t> parts;  // channels of each part
+  std::vector<int64_t> spatial;  // (H, W) or (D, H, W)
+  int64_t cout;
+  Activation act;
+  bool bias;
+};
+
+Shape cat_part_shape(const CatCase& k, int64_t c) {
+  return k.spatial.size() == 2 ? Shape{1, c, k.spatial[0], k.spatial[1]}
+                               : Shape{1, c, k.spatial[0], k.spatial[1], k.spatial[2]};
+}
+
+struct CatData {
+  std::vector<Tensor> xs;
+  Tensor w, b;
+};
+
+CatData make_cat(const CatCase& k, uint64_t seed) {
+  CatData d;
+  int64_t c = 0;
+  for (int64_t ci : k.parts) {
+    d.xs.push_back(random_tensor(cat_part_shape(k, ci), seed++));
+    c += ci;
+  }
+  d.w = k.spatial.size() == 2 ? random_tensor(Shape{k.cout, c, 1, 1}, seed, 1.0f / float(c))
+                              : random_tensor(Shape{k.cout, c, 1, 1, 1}, seed, 1.0f / float(c));
+  d.b = random_tensor(Shape{k.cout}, seed + 1, 0.5f);
+  return d;
+}
+
+// conv(cat(xs)) by the conv entry point under `policy` (ForceFast: the
+// Pointwise path), on the made concatenation.
+Tensor cat_then_conv(const CatCase& k, const CatData& d, ops::PathPolicy policy) {
+  int64_t c = 0;
+  for (int64_t ci : k.parts) c += ci;
+  Tensor cat = Tensor::zeros(cat_part_shape(k, c));
+  ops::concat(d.xs.data(), d.xs.size(), cat);
+  Tensor y = Tensor::zeros(cat_part_shape(k, k.cout));
+  ops::ScopedPathPolicy sp(policy);
+  if (k.spatial.size() == 2) {
+    ops::Conv2dParams p;
+    p.act = k.act;
+    ops::conv2d(cat, d.w, k.bias ? &d.b : nullptr, y, p);
+  } else {
+    ops::Conv3dParams p;
+    p.act = k.act;
+    ops::conv3d(cat, d.w, k.bias ? &d.b : nullptr, y, p);
+  }
+  return y;
+}
+
+Tensor conv_on_parts(const CatCase& k, const CatData& d) {
+  Tensor y = Tensor::zeros(cat_part_shape(k, k.cout));
+  float* py = y.data<float>();
+  for (int64_t i = 0; i < y.numel(); ++i) py[i] = 12345.0f;  // every element must be written
+  ops::ConvOfCatParams p;
+  p.act = k.act;
+  ops::conv1x1_of_cat(d.xs.data(), d.xs.size(), d.w, k.bias ? &d.b : nullptr, y, p);
+  return y;
+}
+
+}  // namespace
+
+TEST_CASE("1x1 conv of a concatenation: bit-identical to the Pointwise path on the made concatenation") {
+  const Activation ge = Activation::GELU;
+  const CatCase cases[] = {
+      {{16, 16, 24}, {40, 70}, 16, ge, true},         // S's ref agg_1 (up, skip, image feature) at a small size
+      {{32, 32, 32}, {47, 155}, 32, ge, true},        // L's, P not a multiple of the micro-tile's width
+      {{1, 7, 9}, {13, 17}, 5, Activation::SiLU, false},  // odd channels, a part of one channel, partial panels
+      {{3}, {5, 5}, 40, ge, true},                    // one part, fewer positions than one tile
+      {{16, 24}, {64, 64}, 24, ge, true},             // planes of 4 KiB multiples: the copied path on one thread
+      {{40, 40}, {6, 12, 39}, 40, ge, true},          // the 3-d aggregation's agg_0 (up3, c2)
+      {{8, 5}, {3, 7, 11}, 12, Activation::None, true},  // 3-d, odd sizes
+  };
+  uint64_t seed = 5000;
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    for (const CatCase& k : cases) {
+      std::string what = std::to_string(k.spatial.size()) + "-d parts";
+      for (int64_t c : k.parts) what += " " + std::to_string(c);
+      what += " -> " + std::to_string(k.cout) + ", " + std::to_string(threads) + " thread(s)";
+      CAPTURE(what);
+      const CatData d = make_cat(k, seed += 10);
+      const Tensor f = conv_on_parts(k, d);
+      const ops::ConvOp op = k.spatial.size() == 2 ? ops::ConvOp::Conv2d : ops::ConvOp::Conv3d;
+      CHECK(ops::last_conv_path(op) == ops::ConvPath::PointwiseCat);
+      CHECK(bit_equal(f, cat_then_conv(k, d, ops::PathPolicy::ForceFast)));
+      CHECK(ops::last_conv_path(op) == ops::ConvPath::Pointwise);  // what it is compared with
+      ESM_CHECK_CLOSE(f, cat_then_conv(k, d, ops::PathPolicy::ForceReference), 1e-5, 1e-5, what);
+    }
+  }
+  esm::set_num_threads(2);
+  CHECK(std::string(ops::conv_path_name(ops::ConvPath::PointwiseCat)) == "pointwise-cat");
+  // The same tensor twice is a valid concatenation (rows that coincide).
+  const CatCase twice{{16, 16}, {20, 30}, 8, ge, true};
+  CatData d = make_cat(twice, 77);
+  d.xs[1] = d.xs[0];
+  CHECK(bit_equal(conv_on_parts(twice, d), cat_then_conv(twice, d, ops::PathPolicy::ForceFast)));
+}
+
+TEST_CASE("1x1 conv of a concatenation: when it runs on the parts, and the errors") {
+  const CatCase k{{16, 16, 24}, {40, 70}, 16, Activation::GELU, true};
+  const CatData d = make_cat(k, 91);
+  auto fusable = [](const CatData& c) { return ops::conv1x1_of_cat_fusable(c.xs.data(), c.xs.size(), c.w.shape()); };
+  {
+    ops::ScopedPrecision fp32(ops::Precision::FP32);
+    CHECK(fusable(d));
+    {
+      ops::ScopedPathPolicy ref(ops::PathPolicy::ForceReference);
+      CHECK_FALSE(fusable(d));
+    }
+    {
+      ops::ScopedPathPolicy fast(ops::PathPolicy::ForceFast);
+      CHECK(fusable(d));
+    }
+    {
+      ops::ScopedFusion off(false);
+      CHECK_FALSE(fusable(d));
+    }
+    CatData three = d;  // not a 1x1 kernel
+    three.w = random_tensor(Shape{16, 56, 3, 3}, 92);
+    CHECK_FALSE(fusable(three));
+    CatData fewer = d;  // weights for 48 of the 56 channels
+    fewer.w = random_tensor(Shape{16, 48, 1, 1}, 93);
+    CHECK_FALSE(fusable(fewer));
+    CatData batch = d;  // batch 2
+    for (Tensor& x : batch.xs) x = random_tensor(Shape{2, x.dim(1), 40, 70}, 94);
+    CHECK_FALSE(fusable(batch));
+    CatData ragged = d;  // parts of different sizes
+    ragged.xs[2] = random_tensor(Shape{1, 24, 40, 71}, 95);
+    CHECK_FALSE(fusable(ragged));
+    CatData one = make_cat(CatCase{{1}, {10, 10}, 1, Activation::None, false}, 96);  // 1 -> 1: the depthwise path
+    CHECK_FALSE(fusable(one));
+    CHECK_FALSE(ops::conv1x1_of_cat_fusable(d.xs.data(), 0, d.w.shape()));
+  }
+  if (simd::best_bf16_kernel() != simd::Bf16Kernel::None) {
+    // A conv that would run in bf16 runs on the made concatenation (forced kernel; 256+ channels).
+    const CatData wide = make_cat(CatCase{{160, 160}, {12, 39}, 64, Activation::GELU, true}, 97);
+    ops::ScopedPrecision bf16(ops::Precision::BF16);
+    ops::ScopedBf16Kernel forced(simd::best_bf16_kernel());
+    CHECK_FALSE(fusable(wide));
+  } else {
+    MESSAGE("no bf16 kernel on this machine: the bf16 rule of conv1x1_of_cat_fusable is not exercised");
+  }
+  ops::ConvOfCatParams p;
+  Tensor y = Tensor::zeros(Shape{1, 16, 40, 70});
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 0, d.w, &d.b, y, p), doctest::Contains("no input parts"),
+                       esm::Error);
+  CatData ragged = d;
+  ragged.xs[1] = random_tensor(Shape{1, 16, 41, 70}, 98);
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(ragged.xs.data(), 3, d.w, &d.b, y, p),
+                       doctest::Contains("does not concatenate"), esm::Error);
+  const Tensor w48 = random_tensor(Shape{16, 48, 1, 1}, 99);
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, w48, &d.b, y, p), doctest::Contains("does not take"),
+                       esm::Error);
+  const Tensor w3 = random_tensor(Shape{16, 56, 3, 3}, 100);
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, w3, &d.b, y, p), doctest::Contains("not a 1x1 kernel"),
+                       esm::Error);
+  Tensor wrong = Tensor::zeros(Shape{1, 16, 40, 71});
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, d.w, &d.b, wrong, p), doctest::Contains("output has shape"),
+                       esm::Error);
+  const Tensor bad_bias = random_tensor(Shape{15}, 101);
+  CHECK_THROWS_AS(ops::conv1x1_of_cat(d.xs.data(), 3, d.w, &bad_bias, y, p), esm::Error);
+  CatData batch = d;
+  for (Tensor& x : batch.xs) x = random_tensor(Shape{2, x.dim(1), 40, 70}, 102);
+  Tensor y2 = Tensor::zeros(Shape{2, 16, 40, 70});
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(batch.xs.data(), 3, d.w, &d.b, y2, p), doctest::Contains("batch 2"),
+                       esm::Error);
+  // The output may not be one of the parts (part 0 has the output's shape here).
+  Tensor part0 = d.xs[0];
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, d.w, &d.b, part0, p),
+                       doctest::Contains("must not share memory with part 0"), esm::Error);
 }

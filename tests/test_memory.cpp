@@ -354,6 +354,37 @@ TEST_CASE("memory: the fused 3x3 + 1x1 pair runs allocation-free after the first
   CHECK(bit_identical(z, again));
 }
 
+// The 1x1 conv of a concatenation on its parts (ops/conv_cat.h): its row
+// table and GEMM storage are kept per thread, on one thread (the copied
+// path: planes of 4 KiB multiples) and on a fresh team of two.
+TEST_CASE("memory: the 1x1 conv of a concatenation runs allocation-free after the first call") {
+  for (const int threads : {1, 2}) {
+    CAPTURE(threads);
+    const int64_t H = 64, W = 96;
+    const esm::Tensor parts[3] = {pattern_tensor({1, 16, H, W}, 51), pattern_tensor({1, 8, H, W}, 52),
+                                  pattern_tensor({1, 24, H, W}, 53)};
+    const esm::Tensor w = pattern_tensor({20, 48, 1, 1}, 54), b = pattern_tensor({20}, 55);
+    esm::Tensor y = esm::Tensor::zeros({1, 20, H, W});
+    esm::ops::ConvOfCatParams p;
+    p.act = esm::Activation::GELU;
+    long first = -1, later = -1;
+    esm::Tensor again;
+    std::thread t([&] {  // a fresh thread (with a fresh team)
+      esm::set_num_threads(threads);
+      auto run = [&] { esm::ops::conv1x1_of_cat(parts, 3, w, &b, y, p); };
+      first = allocations_of(run);
+      again = y.clone();
+      later = allocations_of([&] {
+        for (int i = 0; i < 4; ++i) run();
+      });
+    });
+    t.join();
+    CHECK(first > 0);
+    CHECK(later == 0);
+    CHECK(bit_identical(y, again));
+  }
+}
+
 TEST_CASE("memory: the model's arena holds the planned live peak, not the sum of activations") {
   const esm::Tensor left = pattern_tensor({1, 3, 128, 192}, 1), right = pattern_tensor({1, 3, 128, 192}, 2);
   for (const esm_test::Variant6& v : esm_test::kVariants) {

@@ -1006,8 +1006,10 @@ TEST_CASE("fast 1x1 conv: crowded planes copied in chunks give the in-place bits
       const float* b = c.bias ? in.b.data<float>() : nullptr;
       esm_test::Guarded copied(s), in_place(s);
       esm_test::Guarded by_default(s);
-      ops::simd::conv_pointwise_copied(in.x.data<float>(), in.w.data<float>(), b, copied.t.data<float>(), g.cin,
-                                       g.cout, g.in[1] * g.in[2], c.act);
+      const float* x = in.x.data<float>();
+      const int64_t P = g.in[1] * g.in[2];
+      ops::simd::conv_pointwise_copied([&](int64_t k) { return x + k * P; }, in.w.data<float>(), b,
+                                       copied.t.data<float>(), g.cin, g.cout, P, c.act);
       ops::simd::conv_pointwise(in.x.data<float>(), in.w.data<float>(), b, in_place.t.data<float>(), g, c.act, false);
       ops::simd::conv_pointwise(in.x.data<float>(), in.w.data<float>(), b, by_default.t.data<float>(), g, c.act);
       CHECK(copied.intact());

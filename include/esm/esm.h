@@ -34,6 +34,7 @@
 #include "esm/ops/dispatch.h"
 #include "esm/ops/inverted_residual.h"
 #include "esm/ops/conv_pair.h"
+#include "esm/ops/conv_cat.h"
 #include "esm/ops/batchnorm.h"
 #include "esm/ops/squeeze_excite.h"
 #include "esm/ops/layernorm.h"

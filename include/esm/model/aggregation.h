@@ -41,14 +41,12 @@ class Aggregation3d {
     Tensor c3 = conv3_.forward(c2, ctx);
     Tensor up3 = up_to(conv3_up_.forward(c3, ctx), c2, ctx);
     c3 = Tensor();
-    Tensor cat2 = cat_channels({up3, c2}, ctx);
-    up3 = c2 = Tensor();
-    c2 = agg0_.forward(std::move(cat2), ctx);
+    c2 = seq_of_cat_forward(agg0_, {up3, c2}, ctx);  // agg_0(cat(up3, c2)), the cat not made where it can
+    up3 = Tensor();
     Tensor up2 = up_to(conv2_up_.forward(c2, ctx), c1, ctx);
     c2 = Tensor();
-    Tensor cat1 = cat_channels({up2, c1}, ctx);
-    up2 = c1 = Tensor();
-    c1 = agg1_.forward(std::move(cat1), ctx);
+    c1 = seq_of_cat_forward(agg1_, {up2, c1}, ctx);
+    up2 = Tensor();
     return conv1_up_.forward(c1, ctx);
   }
 

@@ -310,6 +310,38 @@ inline Tensor cat_channels(std::initializer_list<Tensor> xs, const RunContext& c
   return y;
 }
 
+// Whether the 1x1 conv `pw` runs on cat(xs) without making it
+// (ops/conv_cat.h): stride 1, no padding, groups 1, and the dispatcher's
+// rule (ops::conv1x1_of_cat_fusable).
+inline bool conv_of_cat_fusable(const ConvLayer& pw, std::initializer_list<Tensor> xs) {
+  const bool one = (pw.kind == ConvKind::Conv2d || pw.kind == ConvKind::Conv3d) && pw.geom.kernel == 1 &&
+                   pw.geom.stride == 1 && pw.geom.padding == 0 && pw.geom.groups == 1;
+  return one && ops::conv1x1_of_cat_fusable(xs.begin(), xs.size(), pw.weight.shape());
+}
+
+// pw(cat(xs, dim=1)) for the 1x1 conv pw: on the parts where
+// conv_of_cat_fusable says so (the same bits), else on the made concatenation.
+inline Tensor conv_of_cat_forward(const ConvLayer& pw, std::initializer_list<Tensor> xs, const RunContext& ctx) {
+  if (!conv_of_cat_fusable(pw, xs)) return pw.forward(cat_channels(xs, ctx), ctx);
+  Shape s = xs.begin()->shape();
+  s[1] = 0;
+  for (const Tensor& x : xs) s[1] += x.dim(1);
+  Tensor y = ctx.alloc_uninit(pw.output_shape(s));  // the op writes all of y
+  Profiler::Scope timer(ctx.profiler, pw.name, false, ctx.profiler ? pw.macs(s) : 0);
+  ops::ConvOfCatParams p;
+  p.act = pw.act;
+  ops::conv1x1_of_cat(xs.begin(), xs.size(), pw.weight, &pw.bias, y, p);
+  return y;
+}
+
+// seq(cat(xs, dim=1)) for a sequence whose first layer is a 1x1 conv.
+inline Tensor seq_of_cat_forward(const ConvSeq& seq, std::initializer_list<Tensor> xs, const RunContext& ctx) {
+  ESM_CHECK(!seq.layers.empty());
+  Tensor y = conv_of_cat_forward(seq.layers[0], xs, ctx);
+  for (std::size_t i = 1; i < seq.layers.size(); ++i) y = seq.layers[i].forward(y, ctx);
+  return y;
+}
+
 // x[..., 0:extent] (a window at the origin, as the reference's slicing).
 inline Tensor crop_origin(const Tensor& x, const Shape& extent, const RunContext& ctx) {
   if (extent == x.shape()) return x;

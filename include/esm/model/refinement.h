@@ -59,14 +59,17 @@ class UpRefinement {
 
  private:
   // agg(cat(xs)), agg's first layer a 1x1 conv (stride 1, no padding), xs
-  // [1, Ci, H, W]. A large concatenation (S's full-resolution step: 56
-  // channels at 1/2, 27 MB at KITTI size) is built and fed to the 1x1 conv
-  // in equal bands of rows, each band's output copied into the whole
-  // output: the 1x1 conv sees each pixel on its own, so every output element
-  // is computed as from the whole concatenation.
+  // [1, Ci, H, W]. Where the dispatcher allows (ops/conv_cat.h) the 1x1 conv
+  // reads the parts in place and no concatenation is made. Otherwise (the
+  // reference path, fusion off, bf16) a large concatenation (S's
+  // full-resolution step: 56 channels at 1/2, 27 MB at KITTI size) is built
+  // and fed to the 1x1 conv in equal bands of rows, each band's output
+  // copied into the whole output: the 1x1 conv sees each pixel on its own,
+  // so every output element is computed as from the whole concatenation.
   static Tensor agg_of_cat(const ConvSeq& agg, std::initializer_list<Tensor> xs, const RunContext& ctx) {
     const ConvLayer& pw = agg.layers.at(0);
     ESM_CHECK(pw.kind == ConvKind::Conv2d && pw.geom.kernel == 1 && pw.geom.stride == 1 && pw.geom.padding == 0);
+    if (conv_of_cat_fusable(pw, xs)) return seq_of_cat_forward(agg, xs, ctx);  // no concatenation made
     const Tensor& x0 = *xs.begin();
     const int64_t H = x0.dim(2), W = x0.dim(3);
     int64_t C = 0;

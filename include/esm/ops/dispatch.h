@@ -80,6 +80,8 @@ enum class ConvOp : uint8_t { Conv2d = 0, ConvTranspose2d, Conv3d, ConvTranspose
 // (+ projection) in one pass over row bands (ops/inverted_residual.h).
 // FusedWinogradPw: a 3x3 Winograd conv + the 1x1 conv after it, the 1x1 conv
 // run on each tile row as it is made (ops/conv_pair.h).
+// PointwiseCat: a 1x1 conv of a channel concatenation, each channel read in
+// place from its part (ops/conv_cat.h).
 enum class ConvPath : uint8_t {
   None = 0,
   Reference,
@@ -91,10 +93,11 @@ enum class ConvPath : uint8_t {
   Bf16Avx512,
   FusedPwDw,
   Winograd,
-  FusedWinogradPw
+  FusedWinogradPw,
+  PointwiseCat
 };
 constexpr int kNumConvOps = 4;
-constexpr int kNumConvPaths = 11;
+constexpr int kNumConvPaths = 12;
 enum class Precision : uint8_t { FP32 = 0, BF16 };
 // bf16 only for convs with at least this many input and output channels
 // (the kernels pad Cin to 32 and Cout to 16: smaller convs gain nothing).
@@ -155,6 +158,7 @@ inline const char* conv_path_name(ConvPath p) {
     case ConvPath::FusedPwDw: return "fused-pw-dw";
     case ConvPath::Winograd: return "winograd";
     case ConvPath::FusedWinogradPw: return "fused-winograd-pw";
+    case ConvPath::PointwiseCat: return "pointwise-cat";
   }
   return "?";
 }
@@ -206,7 +210,8 @@ inline int& thread_fusion_override() {  // -1: none
   return f;
 }
 // ESM_FUSION=0 (or off, no) turns the fused paths off (the backbone's blocks,
-// ops/inverted_residual.h; the ESM 3x3 + 1x1 pair, ops/conv_pair.h); anything else or unset: on.
+// ops/inverted_residual.h; the ESM 3x3 + 1x1 pair, ops/conv_pair.h; the 1x1
+// conv of a concatenation on its parts, ops/conv_cat.h); anything else or unset: on.
 // An on/off switch from the environment variable `name`: "1", "on", "yes"
 // switch it on, "0", "off", "no" off; unset or anything else: default_on.
 inline bool env_switch(const char* name, bool default_on) {

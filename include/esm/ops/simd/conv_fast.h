@@ -35,6 +35,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <functional>
 #include <vector>
 
 namespace esm {
@@ -239,7 +240,8 @@ inline bool on_one_thread() { return num_threads() <= 1 || in_parallel(); }
 
 }  // namespace detail
 
-inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
+template <typename RowFn>
+inline void conv_pointwise_copied(RowFn&& row, const float* w, const float* bias, float* y, int64_t cin,
                                   int64_t cout, int64_t P, Activation act);
 
 // The border of one output plane [out0, out1, out2] of a padded 1x1 conv:
@@ -279,7 +281,7 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
   const int64_t K = cin_g;
   const bool padded = g.pad[0] > 0 || g.pad[1] > 0 || g.pad[2] > 0;
   if (copy_crowded && detail::on_one_thread() && !padded && g.n == 1 && G == 1 && rows_crowd_l1(P, K)) {
-    conv_pointwise_copied(x, w, bias, y, g.cin, g.cout, P, act);
+    conv_pointwise_copied([&](int64_t k) { return x + k * P; }, w, bias, y, g.cin, g.cout, P, act);
     return;
   }
   const int64_t gstride = packed_weights_size(cout_g, K), panels = ceil_div(cout_g, kMR);
@@ -319,6 +321,40 @@ inline void conv_pointwise(const float* x, const float* w, const float* bias, fl
     i -= G * panels;
     const int64_t co = i % g.cout;
     fill_pointwise_border(y + i * OD * OH * OW, g.out, g.pad, g.in, apply_activation(act, bias ? bias[co] : 0.0f));
+  });
+}
+
+// 1x1 conv, stride 1, no padding, one image, one group, on K input rows
+// that need not form one tensor: row k (P floats, channel k) starts at
+// rows[k] (ops/conv_cat.h: the channels of a concatenation left in its
+// parts). y [cout, P] = act(W [cout, K] * X + bias). Every output is the
+// same sum in the same order as conv_pointwise on the rows copied into one
+// tensor, so the bits are the same. In place, the GEMM addresses row k as
+// base + koff[k], koff its distance from the lowest row start (rows of
+// separate tensors, in the one flat address space of every target esm
+// builds for); a tile reaching past P is packed (GemmConv::row_len), so no
+// row is read past its end.
+inline void conv_pointwise_rows(const float* const* rows, int64_t K, const float* w, const float* bias, float* y,
+                                int64_t cout, int64_t P, Activation act) {
+  if (K <= 0 || P <= 0 || cout <= 0) return;
+  if (detail::on_one_thread() && rows_crowd_l1(P, K)) {  // as conv_pointwise
+    conv_pointwise_copied([&](int64_t k) { return rows[k]; }, w, bias, y, K, cout, P, act);
+    return;
+  }
+  const float* base = rows[0];
+  for (int64_t k = 1; k < K; ++k) base = std::min(base, rows[k], std::less<const float*>());
+  const std::uintptr_t base_addr = reinterpret_cast<std::uintptr_t>(base);
+  const int64_t panels = ceil_div(cout, kMR);
+  float* Ap = detail::scratch_weights().get(static_cast<std::size_t>(packed_weights_size(cout, K)));
+  GemmConv& c = GemmConv::workspace(0);  // this thread's, reused: no allocation in steady state
+  setup_flat_gemm(c, Ap, cout, K, base, 0, 0, P, bias, act, y, P, 0);
+  c.row_len = P;
+  GemmPhase& ph = c.phases[0];
+  for (int64_t k = 0; k < K; ++k)
+    ph.koff[static_cast<std::size_t>(k)] =
+        static_cast<int64_t>((reinterpret_cast<std::uintptr_t>(rows[k]) - base_addr) / sizeof(float));
+  run_gemm_conv(c, panels, [&](int64_t p) {
+    pack_panel(Ap, cout, K, p, [&](int64_t m, int64_t k) { return w[m * K + k]; });
   });
 }
 
@@ -372,12 +408,14 @@ inline int64_t phase_buffer_cap(const ::esm::ops::detail::ConvGeom& g, int64_t m
                                           : max_buffer_floats;
 }
 
-// conv_pointwise on x [1, cin, P] with crowded planes: chunks of q positions
-// (at most kMaxPhaseBufferFloatsOneThread floats of copy, so that a chunk is
-// still in L2 when the GEMM reads it), each copied with an uncrowded channel
-// stride in the GEMM's prep loop and then multiplied. Every output is the
-// same sum in the same order as in place. Correct on any thread count.
-inline void conv_pointwise_copied(const float* x, const float* w, const float* bias, float* y, int64_t cin,
+// conv_pointwise on x [1, cin, P] with crowded planes, channel k's P floats
+// at row(k): chunks of q positions (at most kMaxPhaseBufferFloatsOneThread
+// floats of copy, so that a chunk is still in L2 when the GEMM reads it),
+// each copied with an uncrowded channel stride in the GEMM's prep loop and
+// then multiplied. Every output is the same sum in the same order as in
+// place. Correct on any thread count.
+template <typename RowFn>
+inline void conv_pointwise_copied(RowFn&& row, const float* w, const float* bias, float* y, int64_t cin,
                                   int64_t cout, int64_t P, Activation act) {
   const int64_t K = cin, panels = ceil_div(cout, kMR);
   const int64_t cap = kMaxPhaseBufferFloatsOneThread;
@@ -392,7 +430,7 @@ inline void conv_pointwise_copied(const float* x, const float* w, const float* b
     const int64_t npack = q0 == 0 ? panels : 0;
     run_gemm_conv(c, K + npack, [&](int64_t i) {
       if (i < K) {
-        std::memcpy(buf + i * Qs, x + i * P + q0, sizeof(float) * static_cast<std::size_t>(nq));
+        std::memcpy(buf + i * Qs, row(i) + q0, sizeof(float) * static_cast<std::size_t>(nq));
         zero_tile_tails(buf + i * Qs, 1, Qs, nq);
         return;
       }

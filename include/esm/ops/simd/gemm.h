@@ -90,6 +90,10 @@ struct GemmConv {
   int64_t N = 1, G = 1, cout_g = 1;
   const float* X = nullptr;  // input buffer
   int64_t x_len = 0;         // floats readable from X (reads past it are packed)
+  // When > 0: each B row holds only row_len readable floats from its start
+  // (B rows taken from separate tensors, conv_pointwise_rows), and a tile
+  // reaching past that is packed instead; x_len is then not consulted.
+  int64_t row_len = 0;
   int64_t x_block = 0;       // floats between (n, g) input blocks: block (n, g) at X + (n*G + g)*x_block
   int64_t slice = 0;         // buffer step per output slice ud
   int64_t row = 0;           // buffer step per output row uh (q = uh*row + uw)
@@ -603,11 +607,14 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             // buffer is copied here.
             Bt = B0 + q0;
             ko = P.koff.data();
-            if (P.K > 0 && xoff + q0 + koff_max[static_cast<std::size_t>(ph)] + kNR > c.x_len) {
+            const bool past_end = c.row_len > 0 ? q0 + kNR > c.row_len
+                                                : xoff + q0 + koff_max[static_cast<std::size_t>(ph)] + kNR > c.x_len;
+            if (P.K > 0 && past_end) {
               float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
               for (int64_t k = 0; k < P.K; ++k) {
                 const int64_t start = xoff + q0 + P.koff[static_cast<std::size_t>(k)];
-                const int64_t avail = std::max<int64_t>(0, std::min<int64_t>(kNR, c.x_len - start));
+                const int64_t left = c.row_len > 0 ? c.row_len - q0 : c.x_len - start;
+                const int64_t avail = std::max<int64_t>(0, std::min<int64_t>(kNR, left));
                 for (int64_t i = 0; i < kNR; ++i) bp[k * kNR + i] = i < avail ? c.X[start + i] : 0.0f;
               }
               Bt = bp;
