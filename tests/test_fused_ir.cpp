@@ -17,6 +17,10 @@
 #include <cstring>
 #include <string>
 #include <vector>
+#if defined(__unix__) || defined(__APPLE__)
+#include <sys/mman.h>
+#include <unistd.h>
+#endif
 
 using esm::Activation;
 using esm::Shape;
@@ -551,6 +555,9 @@ TEST_CASE("1x1 conv of a concatenation: bit-identical to the Pointwise path on t
       {{16, 24}, {64, 64}, 24, ge, true},             // planes of 4 KiB multiples: the copied path on one thread
       {{40, 40}, {6, 12, 39}, 40, ge, true},          // the 3-d aggregation's agg_0 (up3, c2)
       {{8, 5}, {3, 7, 11}, 12, Activation::None, true},  // 3-d, odd sizes
+      // 128 outputs: enough weight panels per task that the first panel
+      // packs each tile's B rows (run_tile_packing) on every SIMD width
+      {{24, 40}, {30, 70}, 128, ge, true},
   };
   uint64_t seed = 5000;
   for (int threads : {1, 2}) {
@@ -571,12 +578,71 @@ TEST_CASE("1x1 conv of a concatenation: bit-identical to the Pointwise path on t
   }
   esm::set_num_threads(2);
   CHECK(std::string(ops::conv_path_name(ops::ConvPath::PointwiseCat)) == "pointwise-cat");
-  // The same tensor twice is a valid concatenation (rows that coincide).
-  const CatCase twice{{16, 16}, {20, 30}, 8, ge, true};
-  CatData d = make_cat(twice, 77);
-  d.xs[1] = d.xs[0];
-  CHECK(bit_equal(conv_on_parts(twice, d), cat_then_conv(twice, d, ops::PathPolicy::ForceFast)));
+  // The same tensor twice is a valid concatenation (rows that coincide), on
+  // a team (above kParallelMinMacs) with enough panels to pack.
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    CAPTURE(threads);
+    const CatCase twice{{32, 32}, {40, 70}, 72, ge, true};
+    CatData d = make_cat(twice, 77);
+    d.xs[1] = d.xs[0];
+    CHECK(bit_equal(conv_on_parts(twice, d), cat_then_conv(twice, d, ops::PathPolicy::ForceFast)));
+  }
+  esm::set_num_threads(2);
 }
+
+#if defined(__unix__) || defined(__APPLE__)
+namespace {
+// A tensor whose last float ends right before an inaccessible page: a read
+// past its end faults (ASan cannot see over-reads that stay inside the
+// 64-byte rounding of an allocation).
+struct PageEndTensor {
+  void* map = nullptr;
+  std::size_t len = 0;
+  Tensor t;
+  PageEndTensor(const Shape& s, uint64_t seed) {
+    const std::size_t page = static_cast<std::size_t>(sysconf(_SC_PAGESIZE));
+    const std::size_t bytes = static_cast<std::size_t>(s.numel()) * sizeof(float);
+    const std::size_t data_pages = (bytes + page - 1) / page;
+    len = (data_pages + 1) * page;
+    map = mmap(nullptr, len, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    REQUIRE(map != MAP_FAILED);
+    uint8_t* guard = static_cast<uint8_t*>(map) + data_pages * page;
+    REQUIRE(mprotect(guard, page, PROT_NONE) == 0);
+    t = Tensor::view_of(esm::Buffer::borrow(guard - bytes, bytes), 0, s);
+    const Tensor r = random_tensor(s, seed);
+    std::memcpy(t.data<float>(), r.data<float>(), bytes);
+  }
+  ~PageEndTensor() { munmap(map, len); }
+  PageEndTensor(const PageEndTensor&) = delete;
+  PageEndTensor& operator=(const PageEndTensor&) = delete;
+};
+}  // namespace
+
+TEST_CASE("1x1 conv of a concatenation: no part is read past its end") {
+  // 47 x 61 = 2867 positions: a tail tile on every SIMD width; 16 and 32
+  // channels keep each part's start 64-byte aligned at its page's end. The
+  // parts are passed highest address first or not, whatever mmap returns,
+  // and in both orders.
+  const CatCase k{{16, 32}, {47, 61}, 128, Activation::GELU, true};
+  PageEndTensor a(cat_part_shape(k, 16), 301), b(cat_part_shape(k, 32), 302);
+  for (int threads : {1, 2}) {
+    esm::set_num_threads(threads);
+    for (const bool swap : {false, true}) {
+      CAPTURE(threads);
+      CAPTURE(swap);
+      CatCase kk = k;
+      CatData d = make_cat(kk, 303);
+      d.xs = swap ? std::vector<Tensor>{b.t, a.t} : std::vector<Tensor>{a.t, b.t};
+      if (swap) kk.parts = {32, 16};
+      const Tensor f = conv_on_parts(kk, d);
+      CHECK(ops::last_conv_path(ops::ConvOp::Conv2d) == ops::ConvPath::PointwiseCat);
+      CHECK(bit_equal(f, cat_then_conv(kk, d, ops::PathPolicy::ForceFast)));
+    }
+  }
+  esm::set_num_threads(2);
+}
+#endif
 
 TEST_CASE("1x1 conv of a concatenation: when it runs on the parts, and the errors") {
   const CatCase k{{16, 16, 24}, {40, 70}, 16, Activation::GELU, true};
@@ -646,8 +712,26 @@ TEST_CASE("1x1 conv of a concatenation: when it runs on the parts, and the error
   Tensor y2 = Tensor::zeros(Shape{2, 16, 40, 70});
   CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(batch.xs.data(), 3, d.w, &d.b, y2, p), doctest::Contains("batch 2"),
                        esm::Error);
-  // The output may not be one of the parts (part 0 has the output's shape here).
+  // The output may not be one of the parts (part 0 has the output's shape here), nor the weight or bias.
   Tensor part0 = d.xs[0];
   CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, d.w, &d.b, part0, p),
                        doctest::Contains("must not share memory with part 0"), esm::Error);
+  Tensor big_w = random_tensor(Shape{16, 44800, 1, 1}, 103);  // 16 x 44800 = 16 x 40 x 70 x 16 floats
+  Tensor y_in_w = Tensor::view_of(big_w.buffer(), 0, Shape{1, 16, 40, 70});
+  const Tensor w_over_y = Tensor::view_of(y_in_w.buffer(), 0, Shape{16, 56, 1, 1});
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, w_over_y, &d.b, y_in_w, p),
+                       doctest::Contains("must not share memory with the weight"), esm::Error);
+  const Tensor b_over_y = Tensor::view_of(y_in_w.buffer(), 64, Shape{16});
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(d.xs.data(), 3, d.w, &b_over_y, y_in_w, p),
+                       doctest::Contains("must not share memory with the bias"), esm::Error);
+  // A part at an address that is not float-aligned (a borrowed buffer): not
+  // fusable, and the op says why.
+  std::vector<uint8_t> raw(static_cast<std::size_t>(16 * 40 * 70) * sizeof(float) + 8);
+  const Tensor odd = Tensor::view_of(esm::Buffer::borrow(raw.data() + 1, raw.size() - 1), 0, Shape{1, 16, 40, 70},
+                                     esm::DType::F32);
+  CatData shifted = d;
+  shifted.xs[0] = odd;
+  CHECK_FALSE(fusable(shifted));
+  CHECK_THROWS_WITH_AS(ops::conv1x1_of_cat(shifted.xs.data(), 3, d.w, &d.b, y, p),
+                       doctest::Contains("float-aligned"), esm::Error);
 }

@@ -41,12 +41,14 @@ class Aggregation3d {
     Tensor c3 = conv3_.forward(c2, ctx);
     Tensor up3 = up_to(conv3_up_.forward(c3, ctx), c2, ctx);
     c3 = Tensor();
-    c2 = seq_of_cat_forward(agg0_, {up3, c2}, ctx);  // agg_0(cat(up3, c2)), the cat not made where it can
-    up3 = Tensor();
+    // agg_0(cat(up3, c2)): the concatenation is not made where the dispatcher allows; the parts
+    // are released once read.
+    Tensor parts2[2] = {std::move(up3), std::move(c2)};
+    c2 = seq_of_cat_forward(agg0_, parts2, 2, ctx);
     Tensor up2 = up_to(conv2_up_.forward(c2, ctx), c1, ctx);
     c2 = Tensor();
-    c1 = seq_of_cat_forward(agg1_, {up2, c1}, ctx);
-    up2 = Tensor();
+    Tensor parts1[2] = {std::move(up2), std::move(c1)};
+    c1 = seq_of_cat_forward(agg1_, parts1, 2, ctx);
     return conv1_up_.forward(c1, ctx);
   }
 

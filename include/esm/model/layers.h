@@ -289,13 +289,14 @@ inline ConvLayer basic_conv(const WeightStore& ws, const std::string& prefix, Co
 // Op glue for model code: each helper takes its output from the context and
 // calls the op's dispatch entry point.
 
-// torch.cat(xs, dim=1) for rank-4 or rank-5 tensors. An initializer list:
-// cat_channels({a, b}, ctx) allocates nothing but its output.
-inline Tensor cat_channels(std::initializer_list<Tensor> xs, const RunContext& ctx) {
-  ESM_CHECK(xs.size() > 0);
-  Shape s = xs.begin()->shape();
+// torch.cat(xs[0..n), dim=1) for rank-4 or rank-5 tensors. Allocates
+// nothing but its output.
+inline Tensor cat_channels(const Tensor* xs, std::size_t n, const RunContext& ctx) {
+  ESM_CHECK(n > 0);
+  Shape s = xs[0].shape();
   int64_t c = 0;
-  for (auto& x : xs) {
+  for (std::size_t j = 0; j < n; ++j) {
+    const Tensor& x = xs[j];
     ESM_REQUIRE(x.rank() == s.rank(), ErrorCode::ShapeMismatch, "concat: ", x.shape().str(), " vs ", s.str());
     for (int i = 0; i < s.rank(); ++i)
       ESM_REQUIRE(i == 1 || x.dim(i) == s[i], ErrorCode::ShapeMismatch, "concat along channels of ",
@@ -306,38 +307,55 @@ inline Tensor cat_channels(std::initializer_list<Tensor> xs, const RunContext& c
   Tensor y = ctx.alloc_uninit(s);
   ops::ConcatParams p;
   p.dim = 1;
-  ops::concat(xs.begin(), xs.size(), y, p);
+  ops::concat(xs, n, y, p);
   return y;
 }
+// cat_channels({a, b}, ctx): an initializer list.
+inline Tensor cat_channels(std::initializer_list<Tensor> xs, const RunContext& ctx) {
+  return cat_channels(xs.begin(), xs.size(), ctx);
+}
 
-// Whether the 1x1 conv `pw` runs on cat(xs) without making it
+// Whether the 1x1 conv `pw` runs on cat(parts) without making it
 // (ops/conv_cat.h): stride 1, no padding, groups 1, and the dispatcher's
 // rule (ops::conv1x1_of_cat_fusable).
-inline bool conv_of_cat_fusable(const ConvLayer& pw, std::initializer_list<Tensor> xs) {
+inline bool conv_of_cat_fusable(const ConvLayer& pw, const Tensor* parts, std::size_t n) {
   const bool one = (pw.kind == ConvKind::Conv2d || pw.kind == ConvKind::Conv3d) && pw.geom.kernel == 1 &&
                    pw.geom.stride == 1 && pw.geom.padding == 0 && pw.geom.groups == 1;
-  return one && ops::conv1x1_of_cat_fusable(xs.begin(), xs.size(), pw.weight.shape());
+  return one && ops::conv1x1_of_cat_fusable(parts, n, pw.weight.shape());
 }
 
-// pw(cat(xs, dim=1)) for the 1x1 conv pw: on the parts where
-// conv_of_cat_fusable says so (the same bits), else on the made concatenation.
-inline Tensor conv_of_cat_forward(const ConvLayer& pw, std::initializer_list<Tensor> xs, const RunContext& ctx) {
-  if (!conv_of_cat_fusable(pw, xs)) return pw.forward(cat_channels(xs, ctx), ctx);
-  Shape s = xs.begin()->shape();
+// pw(cat(parts[0..n), dim=1)) for the 1x1 conv pw: on the parts where
+// conv_of_cat_fusable says so (the same bits), else on the made
+// concatenation. The parts are released (reset) as soon as they are read:
+// after the conv on the parts, or once the concatenation is made.
+inline Tensor conv_of_cat_forward(const ConvLayer& pw, Tensor* parts, std::size_t n, const RunContext& ctx) {
+  auto release = [&] {
+    for (std::size_t i = 0; i < n; ++i) parts[i] = Tensor();
+  };
+  if (!conv_of_cat_fusable(pw, parts, n)) {
+    Tensor cat = cat_channels(parts, n, ctx);
+    release();
+    return pw.forward(cat, ctx);
+  }
+  Shape s = parts[0].shape();
   s[1] = 0;
-  for (const Tensor& x : xs) s[1] += x.dim(1);
+  for (std::size_t i = 0; i < n; ++i) s[1] += parts[i].dim(1);
   Tensor y = ctx.alloc_uninit(pw.output_shape(s));  // the op writes all of y
-  Profiler::Scope timer(ctx.profiler, pw.name, false, ctx.profiler ? pw.macs(s) : 0);
-  ops::ConvOfCatParams p;
-  p.act = pw.act;
-  ops::conv1x1_of_cat(xs.begin(), xs.size(), pw.weight, &pw.bias, y, p);
+  {
+    Profiler::Scope timer(ctx.profiler, pw.name, false, ctx.profiler ? pw.macs(s) : 0);
+    ops::ConvOfCatParams p;
+    p.act = pw.act;
+    ops::conv1x1_of_cat(parts, n, pw.weight, &pw.bias, y, p);
+  }
+  release();
   return y;
 }
 
-// seq(cat(xs, dim=1)) for a sequence whose first layer is a 1x1 conv.
-inline Tensor seq_of_cat_forward(const ConvSeq& seq, std::initializer_list<Tensor> xs, const RunContext& ctx) {
+// seq(cat(parts)) for a sequence whose first layer is a 1x1 conv; the parts
+// are released as conv_of_cat_forward does, before the later layers run.
+inline Tensor seq_of_cat_forward(const ConvSeq& seq, Tensor* parts, std::size_t n, const RunContext& ctx) {
   ESM_CHECK(!seq.layers.empty());
-  Tensor y = conv_of_cat_forward(seq.layers[0], xs, ctx);
+  Tensor y = conv_of_cat_forward(seq.layers[0], parts, n, ctx);
   for (std::size_t i = 1; i < seq.layers.size(); ++i) y = seq.layers[i].forward(y, ctx);
   return y;
 }

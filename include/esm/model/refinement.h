@@ -13,7 +13,6 @@
 
 #include <algorithm>
 #include <cstring>
-#include <initializer_list>
 #include <string>
 
 namespace esm {
@@ -45,12 +44,13 @@ class UpRefinement {
     ESM_REQUIRE(up3.dim(2) >= c2.dim(2) && up3.dim(3) >= c2.dim(3), ErrorCode::ShapeMismatch,
                 "up_refinement: upsampled ", up3.shape().str(), " smaller than ", c2.shape().str());
     up3 = crop_origin(up3, Shape{up3.dim(0), up3.dim(1), c2.dim(2), c2.dim(3)}, ctx);
-    Tensor a2 = agg_of_cat(agg0_, {up3, c2, f1}, ctx);
-    up3 = c2 = Tensor();
+    // The parts of each concatenation are released once agg_of_cat has read them.
+    Tensor parts2[3] = {std::move(up3), std::move(c2), f1};
+    Tensor a2 = agg_of_cat(agg0_, parts2, ctx);
     Tensor up2 = conv2_up_.forward(a2, ctx);
     a2 = Tensor();
-    Tensor a1 = agg_of_cat(agg1_, {up2, c1, f2}, ctx);
-    up2 = c1 = Tensor();
+    Tensor parts1[3] = {std::move(up2), std::move(c1), f2};
+    Tensor a1 = agg_of_cat(agg1_, parts1, ctx);
     return conv1_up_.forward(a1, ctx);
   }
 
@@ -66,11 +66,12 @@ class UpRefinement {
   // and fed to the 1x1 conv in equal bands of rows, each band's output
   // copied into the whole output: the 1x1 conv sees each pixel on its own,
   // so every output element is computed as from the whole concatenation.
-  static Tensor agg_of_cat(const ConvSeq& agg, std::initializer_list<Tensor> xs, const RunContext& ctx) {
+  // The three parts are released (reset) once read, before agg's later layers run.
+  static Tensor agg_of_cat(const ConvSeq& agg, Tensor (&xs)[3], const RunContext& ctx) {
     const ConvLayer& pw = agg.layers.at(0);
     ESM_CHECK(pw.kind == ConvKind::Conv2d && pw.geom.kernel == 1 && pw.geom.stride == 1 && pw.geom.padding == 0);
-    if (conv_of_cat_fusable(pw, xs)) return seq_of_cat_forward(agg, xs, ctx);  // no concatenation made
-    const Tensor& x0 = *xs.begin();
+    if (conv_of_cat_fusable(pw, xs, 3)) return seq_of_cat_forward(agg, xs, 3, ctx);  // no concatenation made
+    const Tensor& x0 = xs[0];
     const int64_t H = x0.dim(2), W = x0.dim(3);
     int64_t C = 0;
     for (const Tensor& x : xs) {
@@ -78,7 +79,7 @@ class UpRefinement {
                   "up_refinement: concatenation of ", x.shape().str(), " and ", x0.shape().str());
       C += x.dim(1);
     }
-    if (C * H * W <= kBandFloats || H < 2) return agg.forward(cat_channels(xs, ctx), ctx);
+    if (C * H * W <= kBandFloats || H < 2) return seq_of_cat_forward(agg, xs, 3, ctx);  // (makes the cat)
     const int64_t cout = pw.out_channels();
     const int64_t nbands = std::min(H, (C * H * W + kBandFloats - 1) / kBandFloats);
     const int64_t rows = (H + nbands - 1) / nbands;
@@ -99,6 +100,7 @@ class UpRefinement {
         std::memcpy(y.data<float>() + (c * H + r0) * W, yb.data<float>() + c * n * W,
                     sizeof(float) * static_cast<std::size_t>(n * W));
     }
+    for (Tensor& x : xs) x = Tensor();
     for (std::size_t i = 1; i < agg.layers.size(); ++i) y = agg.layers[i].forward(y, ctx);
     return y;
   }

@@ -39,6 +39,14 @@ struct ConvOfCatParams {
 
 namespace detail {
 
+// Whether t's floats can be rows of the in-place GEMM: a contiguous
+// float32 tensor at a float-aligned address (a borrowed buffer may be
+// neither).
+inline bool float_rows_ok(const Tensor& t) {
+  return t.defined() && t.dtype() == DType::F32 && t.is_contiguous() &&
+         reinterpret_cast<std::uintptr_t>(t.data<float>()) % alignof(float) == 0;
+}
+
 // The geometry of the conv on the concatenation, or false when xs and w are
 // not parts and weights that conv1x1_of_cat computes (see the header). The
 // shapes are checked only as far as that needs; conv1x1_of_cat reports what
@@ -50,7 +58,7 @@ inline bool conv_cat_geom(const Tensor* xs, std::size_t n, const Shape& w, ConvG
   int64_t c = 0;
   for (std::size_t i = 0; i < n; ++i) {
     const Tensor& x = xs[i];
-    if (!x.defined() || x.rank() != r) return false;
+    if (!float_rows_ok(x) || x.rank() != r) return false;
     for (int d = 0; d < r; ++d)
       if (d != 1 && x.dim(d) != xs[0].dim(d)) return false;
     c += x.dim(1);
@@ -90,8 +98,9 @@ inline bool conv1x1_of_cat_fusable(const Tensor* xs, std::size_t n, const Shape&
 }
 
 // y = act(conv1x1(cat(xs)) + bias) by the in-place GEMM, y preallocated
-// [1, Cout, (D,) H, W], sharing no memory with any part or w; bias [Cout] or
-// null. Throws esm::Error on bad shapes or aliasing, and
+// [1, Cout, (D,) H, W], sharing no memory with any part, w or the bias;
+// bias [Cout] or null. Parts may share memory with each other (the same
+// part twice is a valid concatenation). Throws esm::Error on bad shapes or aliasing, and
 // ErrorCode::Unsupported for parts the kernel does not take (batch above 1).
 // It does not consult the policy: callers ask conv1x1_of_cat_fusable first.
 inline void conv1x1_of_cat(const Tensor* xs, std::size_t n, const Tensor& w, const Tensor* bias, Tensor& y,
@@ -105,6 +114,8 @@ inline void conv1x1_of_cat(const Tensor* xs, std::size_t n, const Tensor& w, con
   int64_t c = 0;
   for (std::size_t i = 0; i < n; ++i) {
     require_f32(xs[i], r, op, "part");
+    ESM_REQUIRE(detail::float_rows_ok(xs[i]), ErrorCode::InvalidArgument, op, ": part ", i,
+                " is not at a float-aligned address");
     for (int d = 0; d < r; ++d)
       ESM_REQUIRE(d == 1 || xs[i].dim(d) == cat[d], ErrorCode::ShapeMismatch, op, ": part ", xs[i].shape().str(),
                   " does not concatenate with ", cat.str(), " along channels");
@@ -126,6 +137,8 @@ inline void conv1x1_of_cat(const Tensor* xs, std::size_t n, const Tensor& w, con
                 ErrorCode::InvalidArgument, op, ": the output must not share memory with part ", i);
   ESM_REQUIRE(!detail::floats_overlap(y.data<float>(), y.numel(), w.data<float>(), w.numel()),
               ErrorCode::InvalidArgument, op, ": the output must not share memory with the weight");
+  ESM_REQUIRE(!bias || !detail::floats_overlap(y.data<float>(), y.numel(), bias->data<float>(), bias->numel()),
+              ErrorCode::InvalidArgument, op, ": the output must not share memory with the bias");
   detail::ConvGeom g;
   ESM_CHECK(detail::conv_cat_geom(xs, n, w.shape(), g));
   const ConvOp cop = detail::conv_cat_op(xs);
