@@ -17,10 +17,9 @@
 #include <cstring>
 #include <string>
 #include <vector>
-#if defined(__unix__) || defined(__APPLE__)
-#include <sys/mman.h>
+
+#include <sys/mman.h>  // (POSIX, as the library's io/file.h: the guard-page test)
 #include <unistd.h>
-#endif
 
 using esm::Activation;
 using esm::Shape;
@@ -591,7 +590,6 @@ TEST_CASE("1x1 conv of a concatenation: bit-identical to the Pointwise path on t
   esm::set_num_threads(2);
 }
 
-#if defined(__unix__) || defined(__APPLE__)
 namespace {
 // A tensor whose last float ends right before an inaccessible page: a read
 // past its end faults (ASan cannot see over-reads that stay inside the
@@ -642,7 +640,6 @@ TEST_CASE("1x1 conv of a concatenation: no part is read past its end") {
   }
   esm::set_num_threads(2);
 }
-#endif
 
 TEST_CASE("1x1 conv of a concatenation: when it runs on the parts, and the errors") {
   const CatCase k{{16, 16, 24}, {40, 70}, 16, Activation::GELU, true};

@@ -41,10 +41,11 @@ namespace detail {
 
 // Whether t's floats can be rows of the in-place GEMM: a contiguous
 // float32 tensor at a float-aligned address (a borrowed buffer may be
-// neither).
+// neither). The buffer's start is tested: a view's offset counts whole
+// elements, and no misaligned float pointer is formed.
 inline bool float_rows_ok(const Tensor& t) {
   return t.defined() && t.dtype() == DType::F32 && t.is_contiguous() &&
-         reinterpret_cast<std::uintptr_t>(t.data<float>()) % alignof(float) == 0;
+         reinterpret_cast<std::uintptr_t>(t.buffer()->data()) % alignof(float) == 0;
 }
 
 // The geometry of the conv on the concatenation, or false when xs and w are
