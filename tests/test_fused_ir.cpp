@@ -180,6 +180,30 @@ TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
   CHECK_FALSE(ops::inverted_residual_fusable(Shape{2, 16, 160, 192}, 96, 24));  // batch 2
   CHECK_FALSE(ops::inverted_residual_fusable(d.x.shape(), c.mid, 0));  // no projection: only from 4 Mi floats
   {
+    // On one thread the bound is 1.25 Mi floats (kFusedIRMinFloatsOneThread):
+    // S's 192 x 48 x 156 blocks fuse there, and not on a team of two.
+    const Shape s48{1, 32, 48, 156};  // 1.44 M floats expanded to 192 channels
+    esm::set_num_threads(1);
+    CHECK(ops::inverted_residual_fusable(s48, 192, 32));
+    CHECK_FALSE(ops::inverted_residual_fusable(Shape{1, 96, 24, 78}, 576, 96));  // 1.08 M floats: separate
+    CHECK_FALSE(ops::inverted_residual_fusable(s48, 192, 0));                    // no projection: 4 Mi still
+    esm::set_num_threads(2);
+    if (esm::num_threads() >= 2) CHECK_FALSE(ops::inverted_residual_fusable(s48, 192, 32));
+#if defined(_OPENMP)
+    // Inside a parallel region (the stereo pair's images, one per thread).
+    int inside = -1, team = 0;
+#pragma omp parallel num_threads(2)
+    {
+#pragma omp master
+      {
+        team = omp_get_num_threads();
+        inside = ops::inverted_residual_fusable(s48, 192, 32) ? 1 : 0;
+      }
+    }
+    if (team == 2) CHECK(inside == 1);  // (an inactive one-thread region is no parallel region)
+#endif
+  }
+  {
     ops::ScopedFusion off(false);
     CHECK_FALSE(ops::inverted_residual_fusable(d.x.shape(), c.mid, c.cout));
   }

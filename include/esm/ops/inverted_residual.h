@@ -10,11 +10,13 @@
 //
 // The model calls inverted_residual_fusable() first and runs the separate
 // convs when it says no: with fusion off (ops::set_fusion, ESM_FUSION=0),
-// under PathPolicy::ForceReference (the scalar
-// specification), for batches > 1, when a 1x1 conv would run in bf16 under
-// Precision::BF16 with AMX or a forced kernel (bf16_pointwise_unfuses), and for small expanded tensors (those stay in cache
-// anyway). The fused result is bit-identical to the separate fast paths
-// (tests/test_fused_ir.cpp), so the golden tolerances do not change.
+// under PathPolicy::ForceReference (the scalar specification), for batches
+// > 1, when a 1x1 conv would run in bf16 under Precision::BF16 with AMX or a
+// forced kernel (bf16_pointwise_unfuses), and for small expanded tensors
+// (those stay in cache anyway; the bound is lower on one thread, see
+// kFusedIRMinFloatsOneThread). The fused result is bit-identical to the
+// separate fast paths (tests/test_fused_ir.cpp), so the golden tolerances do
+// not change.
 #pragma once
 #ifndef ESM_INSIDE_ESM_H
 #error "include <esm/esm.h>, not esm/ops/inverted_residual.h directly"
@@ -43,13 +45,25 @@ struct FusedIRParams {
 // block1.0.0 at KITTI size is 46 MB).
 constexpr int64_t kFusedIRMinFloats = int64_t(1) << 21;
 constexpr int64_t kFusedIRMinFloatsNoProjection = int64_t(1) << 22;
+// On one thread (threads = 1, or inside a parallel region: the stereo
+// pair's two images run one per thread) fusing with a projection pays from
+// 1.25 Mi floats. Same-process A/B on the Zen 5 of bench/RESULTS.md
+// (2026-12-25; 2 MiB L2, 32 MiB L3), fused / separate, median of 21
+// alternating calls: S's 192 x 48 x 156 blocks (block2.0.1/2.0.2, stride 1;
+// block3.0.0, stride 2) 0.81-0.93 on one thread, 0.91-1.10 on two; the
+// 1/16 and 1/32 blocks (0.45-1.08 M floats) 1.06-1.18 on one thread and
+// 1.04-1.32 on two, so those stay separate.
+constexpr int64_t kFusedIRMinFloatsOneThread = int64_t(5) << 18;
 
 // Whether fused_inverted_residual runs fused for an input x: [N, Cin, H, W]
 // expanded to `mid` channels (projection to `cout` channels, 0: none).
 inline bool inverted_residual_fusable(const Shape& x, int64_t mid, int64_t cout) {
   if (path_policy() == PathPolicy::ForceReference || !fusion_enabled()) return false;
   if (x.rank() != 4 || x[0] != 1) return false;
-  if (mid * x[2] * x[3] < (cout > 0 ? kFusedIRMinFloats : kFusedIRMinFloatsNoProjection)) return false;
+  const int64_t min_floats = cout == 0                       ? kFusedIRMinFloatsNoProjection
+                             : simd::detail::on_one_thread() ? kFusedIRMinFloatsOneThread
+                                                             : kFusedIRMinFloats;
+  if (mid * x[2] * x[3] < min_floats) return false;
   if (bf16_pointwise_unfuses(x[1], mid) || (cout > 0 && bf16_pointwise_unfuses(mid, cout)))
     return false;  // that 1x1 conv runs in bf16 unfused
   return true;
