@@ -183,6 +183,8 @@ TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
     // On one thread the bound is 1.25 Mi floats (kFusedIRMinFloatsOneThread):
     // S's 192 x 48 x 156 blocks fuse there, and not on a team of two.
     const Shape s48{1, 32, 48, 156};  // 1.44 M floats expanded to 192 channels
+    const int threads_before = esm::num_threads();
+    ops::ScopedPrecision fp32(ops::Precision::FP32);  // whatever ESM_PRECISION says
     esm::set_num_threads(1);
     CHECK(ops::inverted_residual_fusable(s48, 192, 32));
     CHECK_FALSE(ops::inverted_residual_fusable(Shape{1, 96, 24, 78}, 576, 96));  // 1.08 M floats: separate
@@ -202,6 +204,20 @@ TEST_CASE("fused IR block: the op entry point, its rules and its errors") {
     }
     if (team == 2) CHECK(inside == 1);  // (an inactive one-thread region is no parallel region)
 #endif
+    // Under bf16, a block whose 1x1 conv would run in bf16 on its own keeps
+    // the team's bound on one thread too, so that a paired run (fused, fp32)
+    // and an unpaired one (separate, that conv in bf16) give the same bits.
+    {
+      ops::ScopedPrecision bf16(ops::Precision::BF16);
+      const Shape s384{1, 64, 24, 156};  // 1.44 M floats expanded to 384 channels, projected to 64
+      const bool bf16_conv = ops::bf16_pointwise_runs(64, 384) || ops::bf16_pointwise_runs(384, 64);
+      esm::set_num_threads(1);
+      const bool one = ops::inverted_residual_fusable(s384, 384, 64);
+      CHECK(one == !bf16_conv);  // (no bf16 kernel here: the one-thread bound)
+      esm::set_num_threads(2);
+      if (bf16_conv) CHECK(one == ops::inverted_residual_fusable(s384, 384, 64));
+    }
+    esm::set_num_threads(threads_before);
   }
   {
     ops::ScopedFusion off(false);

@@ -191,8 +191,9 @@ TEST_CASE("memory: the bf16 path runs allocation-free after the first run") {
   }
 }
 
-// The fused inverted-residual path (at model sizes only from 2 Mi expanded
-// floats; called directly here, with and without projection).
+// The fused inverted-residual path (at model sizes only from 1.25 Mi expanded
+// floats on one thread, 2 Mi on a team; called directly here, with and
+// without projection).
 TEST_CASE("memory: the fused block path runs allocation-free after the first call") {
   const esm::Tensor x = pattern_tensor({1, 16, 40, 70}, 5);
   const esm::Tensor wa = pattern_tensor({96, 16, 1, 1}, 6), ba = pattern_tensor({96}, 7);

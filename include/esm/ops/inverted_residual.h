@@ -35,8 +35,9 @@ struct FusedIRParams {
   Activation act_project = Activation::None;  // used when w_project is given
 };
 
-// Expanded tensors (Cmid * H * W floats) below this run unfused: 2 Mi
-// floats (8 MB, twice the L2 of the machines in bench/RESULTS.md). Smaller
+// Expanded tensors (Cmid * H * W floats) below this run unfused on a team
+// of threads: 2 Mi floats (8 MB, twice the L2 of the machines in
+// bench/RESULTS.md; on one thread see kFusedIRMinFloatsOneThread). Smaller
 // ones stay in cache between the separate convs, and there fusing measured
 // slower in the whole model (S's 1/16-resolution blocks, 0.7-1.1 M floats:
 // 4.3-9.8 ms fused against 4.0-5.9 ms separate). Without the projection (SE blocks: the squeeze needs the whole
@@ -52,7 +53,8 @@ constexpr int64_t kFusedIRMinFloatsNoProjection = int64_t(1) << 22;
 // alternating calls: S's 192 x 48 x 156 blocks (block2.0.1/2.0.2, stride 1;
 // block3.0.0, stride 2) 0.81-0.93 on one thread, 0.91-1.10 on two; the
 // 1/16 and 1/32 blocks (0.45-1.08 M floats) 1.06-1.18 on one thread and
-// 1.04-1.32 on two, so those stay separate.
+// 1.04-1.32 on two, so those stay separate. Not where one of the block's
+// 1x1 convs would run in bf16 on its own (Precision::BF16): see below.
 constexpr int64_t kFusedIRMinFloatsOneThread = int64_t(5) << 18;
 
 // Whether fused_inverted_residual runs fused for an input x: [N, Cin, H, W]
@@ -60,9 +62,15 @@ constexpr int64_t kFusedIRMinFloatsOneThread = int64_t(5) << 18;
 inline bool inverted_residual_fusable(const Shape& x, int64_t mid, int64_t cout) {
   if (path_policy() == PathPolicy::ForceReference || !fusion_enabled()) return false;
   if (x.rank() != 4 || x[0] != 1) return false;
-  const int64_t min_floats = cout == 0                       ? kFusedIRMinFloatsNoProjection
-                             : simd::detail::on_one_thread() ? kFusedIRMinFloatsOneThread
-                                                             : kFusedIRMinFloats;
+  // The one-thread bound only where the block's 1x1 convs run in float32
+  // when separate too: otherwise a paired run (one thread per image) would
+  // compute them fused in float32 and an unpaired one separately in bf16,
+  // and the two must give the same bits (api.h, Model::set_pair_parallel).
+  const bool one_thread = simd::detail::on_one_thread() && !bf16_pointwise_runs(x[1], mid) &&
+                          (cout == 0 || !bf16_pointwise_runs(mid, cout));
+  const int64_t min_floats = cout == 0    ? kFusedIRMinFloatsNoProjection
+                             : one_thread ? kFusedIRMinFloatsOneThread
+                                          : kFusedIRMinFloats;
   if (mid * x[2] * x[3] < min_floats) return false;
   if (bf16_pointwise_unfuses(x[1], mid) || (cout > 0 && bf16_pointwise_unfuses(mid, cout)))
     return false;  // that 1x1 conv runs in bf16 unfused
