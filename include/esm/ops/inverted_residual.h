@@ -38,8 +38,8 @@ struct FusedIRParams {
 // Expanded tensors (Cmid * H * W floats) below this run unfused on a team
 // of threads, and on one thread where a 1x1 conv of the block would run in
 // bf16 on its own: 2 Mi floats (8 MB, twice the L2 of the machines in
-// bench/RESULTS.md; otherwise on one thread see kFusedIRMinFloatsOneThread). Smaller
-// ones stay in cache between the separate convs, and there fusing measured
+// bench/RESULTS.md; otherwise on one thread see kFusedIRMinFloatsOneThread).
+// Smaller ones stay in cache between the separate convs, and there fusing measured
 // slower in the whole model (S's 1/16-resolution blocks, 0.7-1.1 M floats:
 // 4.3-9.8 ms fused against 4.0-5.9 ms separate). Without the projection (SE blocks: the squeeze needs the whole
 // depthwise output first) only the expanded tensor is saved, and fusing
