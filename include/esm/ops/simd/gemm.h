@@ -252,18 +252,39 @@ ESM_ALWAYS_INLINE void tile_step(const float* ESM_RESTRICT a, const float* ESM_R
   tile_fma<R>(a, bv, c);
 }
 
+// B row k of the next tile (pf: that tile's B, the same koff) into L2.
+ESM_ALWAYS_INLINE void prefetch_tile_row(const float* pf, const int64_t* ESM_RESTRICT koff, int64_t k) {
+#if defined(__GNUC__) || defined(__clang__)
+  unroll<kNV>([&](auto v) ESM_INLINE_LAMBDA { __builtin_prefetch(pf + koff[k] + v * kW, 0, 2); });
+#else
+  (void)pf, (void)koff, (void)k;
+#endif
+}
+
 // acc[r][v] = sum_k A[k*kMR + r] * B[koff[k] + v*kW + lane]
-// (koff == nullptr: B is packed, row k at B + k*kNR).
+// (koff == nullptr: B is packed, row k at B + k*kNR). With pf (in place
+// only), step k also prefetches row k of the next tile (prefetch_tile_row);
+// panels of few rows (U > 1 below) take no pf: run_gemm_conv prefetches for
+// them before the panel.
 // Panels of few rows (R*kNV < 8 accumulators: cout 1..2, e.g. ESM's
 // 16->1 tails and 32->1 deconvs) would be bound by the FMA latency, so they
 // keep U interleaved accumulator sets over k (k mod U), summed at the end.
+// Whether panels of R rows accumulate in one set (U == 1 in tile_accumulate).
+constexpr bool tile_single_set(int64_t R) { return R * kNV >= 8; }
 template <int R>
 ESM_ALWAYS_INLINE void tile_accumulate(int64_t K, const float* ESM_RESTRICT A, const float* ESM_RESTRICT B,
-                                       const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV]) {
-  constexpr int U = R * kNV >= 8 ? 1 : (8 + R * kNV - 1) / (R * kNV);
+                                       const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV], const float* pf = nullptr) {
+  constexpr int U = tile_single_set(R) ? 1 : (8 + R * kNV - 1) / (R * kNV);
   tile_zero<R>(c);
+  if (!koff) pf = nullptr;
   if constexpr (U == 1) {
-    if (koff) {
+    if (pf) {
+      ESM_GCC_UNROLL(ESM_KUNROLL)
+      for (int64_t k = 0; k < K; ++k) {
+        prefetch_tile_row(pf, koff, k);
+        tile_step<R>(A + k * kMR, B + koff[k], c);
+      }
+    } else if (koff) {
       ESM_GCC_UNROLL(ESM_KUNROLL)
       for (int64_t k = 0; k < K; ++k) tile_step<R>(A + k * kMR, B + koff[k], c);
     } else {
@@ -335,23 +356,24 @@ struct TileStore {
 template <int R>
 inline void run_tile(int64_t K, const float* A, const float* B, const int64_t* koff, const float* bias,
                      Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg, bool direct,
-                     int64_t ystep) {
+                     int64_t ystep, const float* pf = nullptr) {
   vf c[R][kNV];
-  tile_accumulate<R>(K, A, B, koff, c);
+  tile_accumulate<R>(K, A, B, koff, c, pf);
   with_activation(act, TileStore<R>{c, bias, y, ldy, seg, nseg, direct, ystep});
 }
 
 // As run_tile for a full panel reading B in place (koff), and also writing
 // every B vector it loads to bp (row k at bp + k*kNR): the copy the tile's
 // later panels read (run_gemm_conv). Its loads are the ones the FMAs wait
-// on anyway, so the copy costs the stores only.
+// on anyway, so the copy costs the stores only. pf: as in tile_accumulate.
 inline void run_tile_packing(int64_t K, const float* A, const float* B, const int64_t* koff, float* bp,
                              const float* bias, Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg,
-                             bool direct, int64_t ystep) {
+                             bool direct, int64_t ystep, const float* pf) {
   vf c[kMR][kNV];
   tile_zero<kMR>(c);
   ESM_GCC_UNROLL(ESM_KUNROLL)
   for (int64_t k = 0; k < K; ++k) {
+    if (pf) prefetch_tile_row(pf, koff, k);
     const float* b = B + koff[k];
     float* ESM_RESTRICT d = bp + k * kNR;
     vf bv[kNV];
@@ -368,15 +390,15 @@ inline void run_tile_packing(int64_t K, const float* A, const float* B, const in
 template <int R = 1>
 inline void run_tile_rows(int rows, int64_t K, const float* A, const float* B, const int64_t* koff,
                           const float* bias, Activation act, float* y, int64_t ldy, const TileSeg* seg, int nseg,
-                          bool direct, int64_t ystep) {
+                          bool direct, int64_t ystep, const float* pf = nullptr) {
   if constexpr (R < kMR) {
     if (rows == R) {
-      run_tile<R>(K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep);
+      run_tile<R>(K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep, pf);
       return;
     }
-    run_tile_rows<R + 1>(rows, K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep);
+    run_tile_rows<R + 1>(rows, K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep, pf);
   } else {
-    run_tile<kMR>(K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep);
+    run_tile<kMR>(K, A, B, koff, bias, act, y, ldy, seg, nseg, direct, ystep, pf);
   }
 }
 
@@ -622,10 +644,11 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             }
             return true;
           };
-          auto tile_panel = [&](int64_t p, int nseg, bool direct, const float* Bt, const int64_t* ko) {
+          auto tile_panel = [&](int64_t p, int nseg, bool direct, const float* Bt, const int64_t* ko,
+                                const float* pf = nullptr) {
             const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
             detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr, c.act,
-                                  yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
+                                  yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw, pf);
           };
           int nseg = 0;
           bool direct = false;
@@ -639,15 +662,27 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
           }
           for (int64_t t = T.t0; t < t_end; ++t) {
             if (!tile_setup(t, nseg, direct, Bt, ko)) continue;
-#if defined(__GNUC__) || defined(__clang__)
             // The next tile's B rows, into L2: a 1x1 conv's K rows (or a 3x3
             // conv's Cin*KH rows) are K separate streams, more than the
             // hardware prefetchers follow, so without this the first panel
-            // of every tile waits on memory.
+            // of every tile waits on memory. A first panel of >= 3 rows
+            // issues them row by row in its k loop (pfn), spread over its
+            // FMAs; one of 1-2 rows (a k step of 3-6 FMAs) gets them in one
+            // burst before it, as every panel did until 2026-12-25. Same
+            // loads and FMAs either way: same bits. Measured against the
+            // burst (bench/RESULTS.md, 2026-12-25, pair-ratio medians): L's
+            // ref4.agg_1.0 (96 -> 32 1x1 of a concatenation, 46 MB read from
+            // memory) 0.78-0.82, L.agg.agg_0.0 0.89-0.97, the L3-resident
+            // 1x1 convs within the noise; the 32->1 transposed conv (1-row
+            // panels) 1.07-1.18 in the loop, hence the burst there.
+            const float* pfn = nullptr;
+#if defined(__GNUC__) || defined(__clang__)
             if (ESM_GEMM_PREFETCH && ko && t + 1 < t_end) {
-              const float* Bn = Bt + kNR;
-              for (int64_t k = 0; k < P.K; ++k)
-                for (int v = 0; v < kNV; ++v) __builtin_prefetch(Bn + ko[k] + v * kW, 0, 2);
+              if (detail::tile_single_set(std::min<int64_t>(kMR, c.cout_g - T.p0 * kMR))) {
+                pfn = Bt + kNR;
+              } else {
+                for (int64_t k = 0; k < P.K; ++k) detail::prefetch_tile_row(Bt + kNR, ko, k);
+              }
             }
 #endif
             int64_t p = T.p0;
@@ -655,12 +690,16 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
                 T.p1 - T.p0 >= detail::kPackMinPanels && c.cout_g - p * kMR >= kMR) {
               float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
               detail::run_tile_packing(P.K, Ag + p * P.K * kMR, Bt, ko, bp, bias_g ? bias_g + p * kMR : nullptr, c.act,
-                                       yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw);
+                                       yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw, pfn);
               Bt = bp;
               ko = nullptr;
               ++p;
+              pfn = nullptr;
             }
-            for (; p < T.p1; ++p) tile_panel(p, nseg, direct, Bt, ko);
+            for (; p < T.p1; ++p) {
+              tile_panel(p, nseg, direct, Bt, ko, pfn);
+              pfn = nullptr;  // the first panel's loads bring the rows in for the rest
+            }
           }
         }
       }
