@@ -261,16 +261,18 @@ ESM_ALWAYS_INLINE void prefetch_tile_row(const float* pf, const int64_t* ESM_RES
 #endif
 }
 
+// Whether panels of R rows accumulate in one set (U == 1 in tile_accumulate).
+constexpr bool tile_single_set(int64_t R) { return R * kNV >= 8; }
+
 // acc[r][v] = sum_k A[k*kMR + r] * B[koff[k] + v*kW + lane]
 // (koff == nullptr: B is packed, row k at B + k*kNR). With pf (in place
 // only), step k also prefetches row k of the next tile (prefetch_tile_row);
 // panels of few rows (U > 1 below) take no pf: run_gemm_conv prefetches for
 // them before the panel.
-// Panels of few rows (R*kNV < 8 accumulators: cout 1..2, e.g. ESM's
-// 16->1 tails and 32->1 deconvs) would be bound by the FMA latency, so they
-// keep U interleaved accumulator sets over k (k mod U), summed at the end.
-// Whether panels of R rows accumulate in one set (U == 1 in tile_accumulate).
-constexpr bool tile_single_set(int64_t R) { return R * kNV >= 8; }
+// Panels of few rows (R*kNV < 8 accumulators: cout 1..2 where kNV = 3, as
+// on AVX-512 and AVX2; e.g. ESM's 16->1 tails and 32->1 deconvs) would be
+// bound by the FMA latency, so they keep U interleaved accumulator sets
+// over k (k mod U), summed at the end.
 template <int R>
 ESM_ALWAYS_INLINE void tile_accumulate(int64_t K, const float* ESM_RESTRICT A, const float* ESM_RESTRICT B,
                                        const int64_t* ESM_RESTRICT koff, vf (&c)[R][kNV], const float* pf = nullptr) {
@@ -665,10 +667,11 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             // The next tile's B rows, into L2: a 1x1 conv's K rows (or a 3x3
             // conv's Cin*KH rows) are K separate streams, more than the
             // hardware prefetchers follow, so without this the first panel
-            // of every tile waits on memory. A first panel of >= 3 rows
-            // issues them row by row in its k loop (pfn), spread over its
-            // FMAs; one of 1-2 rows (a k step of 3-6 FMAs) gets them in one
-            // burst before it, as every panel did until 2026-12-25. Same
+            // of every tile waits on memory. A first panel that accumulates
+            // in one set (tile_single_set: >= 3 rows where kNV = 3) issues
+            // them row by row in its k loop (pfn), spread over its FMAs; one
+            // of 1-2 rows (a k step of 3-6 FMAs) gets them in one burst
+            // before it, as every tile's first panel did until 2026-12-25. Same
             // loads and FMAs either way: same bits. Measured against the
             // burst (bench/RESULTS.md, 2026-12-25, pair-ratio medians): L's
             // ref4.agg_1.0 (96 -> 32 1x1 of a concatenation, 46 MB read from
