@@ -646,11 +646,12 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             }
             return true;
           };
+          // Panel p's output rows: kMR, fewer in a group's last panel.
+          auto panel_rows = [&](int64_t p) { return static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR)); };
           auto tile_panel = [&](int64_t p, int nseg, bool direct, const float* Bt, const int64_t* ko,
                                 const float* pf = nullptr) {
-            const int rows = static_cast<int>(std::min<int64_t>(kMR, c.cout_g - p * kMR));
-            detail::run_tile_rows(rows, P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr, c.act,
-                                  yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw, pf);
+            detail::run_tile_rows(panel_rows(p), P.K, Ag + p * P.K * kMR, Bt, ko, bias_g ? bias_g + p * kMR : nullptr,
+                                  c.act, yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw, pf);
           };
           int nseg = 0;
           bool direct = false;
@@ -681,7 +682,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
             const float* pfn = nullptr;
 #if defined(__GNUC__) || defined(__clang__)
             if (ESM_GEMM_PREFETCH && ko && t + 1 < t_end) {
-              if (detail::tile_single_set(std::min<int64_t>(kMR, c.cout_g - T.p0 * kMR))) {
+              if (detail::tile_single_set(panel_rows(T.p0))) {
                 pfn = Bt + kNR;
               } else {
                 for (int64_t k = 0; k < P.K; ++k) detail::prefetch_tile_row(Bt + kNR, ko, k);
@@ -690,7 +691,7 @@ inline void run_gemm_conv(const GemmConv& c, int64_t nprep, Prep&& prep) {
 #endif
             int64_t p = T.p0;
             if (ESM_GEMM_PACK_TILES && ko && packable[static_cast<std::size_t>(ph)] && P.K >= detail::kPackMinK &&
-                T.p1 - T.p0 >= detail::kPackMinPanels && c.cout_g - p * kMR >= kMR) {
+                T.p1 - T.p0 >= detail::kPackMinPanels && panel_rows(p) == kMR) {
               float* bp = packed.get(static_cast<std::size_t>(P.K * kNR));
               detail::run_tile_packing(P.K, Ag + p * P.K * kMR, Bt, ko, bp, bias_g ? bias_g + p * kMR : nullptr, c.act,
                                        yimg + p * kMR * ldy, ldy, seg, nseg, direct, c.sw, pfn);
