@@ -755,7 +755,7 @@ TEST_CASE("SIMD activation epilogue: accuracy against the scalar specification")
   // Dense sweep over [-12, 12] (plus the extremes) through the vectorised epilogue.
   std::vector<float> xs;
   for (double v = -12.0; v < 12.0; v += 3e-5) xs.push_back(float(v));
-  // SiLU's and sigmoid's far negative tail, up to where e^-x overflows (x < -88.72); the relative
+  // SiLU's and sigmoid's far negative tail, past where the textbook form's e^-x overflows (x < -88.72); the relative
   // error counts while the exact value is above 1e-30 (SiLU down to about -73, sigmoid to -69).
   for (double v = -100.0; v < -12.0; v += 1e-3) xs.push_back(float(v));
   for (float v : {-1e30f, -100.0f, -88.0f, -20.0f, -1e-30f, 0.0f, 1e-30f, 20.0f, 88.0f, 100.0f, 1e30f}) xs.push_back(v);
@@ -780,7 +780,7 @@ TEST_CASE("SIMD activation epilogue: accuracy against the scalar specification")
       case Activation::ReLU6: CHECK(max_abs == 0.0); break;
       // GELU: absolute error bound (|x| * 1e-7 scale: ~1 ulp of the result for |x| >= 1).
       case Activation::GELU: CHECK(max_abs <= 1e-6); break;
-      // relative bound (2.4e-7 measured, the tail included; 1 ulp = 1.2e-7); the tails of SiLU near -inf
+      // relative bound (3.0e-7 measured, the tail included; 1 ulp = 1.2e-7); the tails of SiLU near -inf
       // are 1e-30-ish.
       case Activation::SiLU:
       case Activation::Sigmoid: CHECK(max_rel <= 1e-6); break;

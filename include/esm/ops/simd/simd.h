@@ -14,7 +14,8 @@
 // (esm::apply_activation), measured over [-12, 12] in steps of 1e-5:
 //   GELU:  |simd - scalar| <= 4.8e-7 absolute (<= ~2 ulp for |x| >= 1);
 //          erf itself (v_erf, A&S 7.1.26) within 5.3e-7 of the exact erf
-//   SiLU, Sigmoid: relative error <= 2.2e-7 (v_exp; xsimd::exp measured 2.3e-7)
+//   SiLU, Sigmoid: relative error <= 3.0e-7 (2.2e-7 against the exact value;
+//          v_exp_neg of -|x|; xsimd::exp of -x measured 2.3e-7 against it)
 //   None, ReLU, ReLU6: exact.
 // tests/test_ops_fast.cpp re-measures these bounds.
 #pragma once
@@ -233,29 +234,37 @@ ESM_ALWAYS_INLINE vf v_erf(const vf& z) {
 ESM_HOT_INLINE vf v_gelu(const vf& x) {
   return vf(0.5f) * x * (vf(1.0f) + v_erf(x * vf(0.70710678118654752f)));
 }
-// e^x for every x: NaN stays NaN, +inf above 88.7228 (e^x > FLT_MAX), 0
-// below -87.3365 (e^x under FLT_MIN: flushed). Same scheme as v_exp_small_neg
-// with a degree-7 series (truncation <= 5e-9 relative) and 2^n applied in two
-// halves, so that n = 128 (x up to 88.72) does not overflow the exponent.
-// Inline, unlike xsimd::exp, which GCC kept out of line in the tools and
-// tests: a call per vector of SiLU and sigmoid (M-gwc: 2.8% of the time in
-// the call itself).
-ESM_ALWAYS_INLINE vf v_exp(const vf& x) {
-  // max(lo, x), min(hi, .): a NaN x passes through (the second operand is returned)
-  const vf xc = xsimd::min(vf(88.7228f), xsimd::max(vf(-87.3365f), x));
+// e^u for u <= 0 or NaN: 0 below -87.3365 (e^u under FLT_MIN: flushed, and
+// e^-inf = 0), NaN stays NaN. Same scheme as v_exp_small_neg with a
+// degree-7 series (truncation <= 5e-9 relative); 2^n is one exponent field,
+// since n >= -126 once u is clamped.
+ESM_ALWAYS_INLINE vf v_exp_neg(const vf& u) {
+  // max(lo, u): a NaN u passes through (the second operand is returned)
+  const vf uc = xsimd::max(vf(-87.3365f), u);
   vf n;
-  const vf r = exp_reduce(xc, n);
+  const vf r = exp_reduce(uc, n);
   const vf p = exp_series_tail(vfma(vfma(vf(1.0f / 5040.0f), r, vf(1.0f / 720.0f)), r, vf(1.0f / 120.0f)), r);
-  const xsimd::batch<int32_t> ni = xsimd::to_int(n);
-  const xsimd::batch<int32_t> n1 = ni >> 1, n2 = ni - n1;
-  const vf s1 = xsimd::bitwise_cast<vf>((n1 + xsimd::batch<int32_t>(127)) << 23);
-  const vf s2 = xsimd::bitwise_cast<vf>((n2 + xsimd::batch<int32_t>(127)) << 23);
-  const vf e = p * s1 * s2;
-  const vf big = vf(std::numeric_limits<float>::infinity());
-  return xsimd::select(x > vf(88.7228f), big, xsimd::select(x < vf(-87.3365f), vf(0.0f), e));
+  const xsimd::batch<int32_t> e = (xsimd::to_int(n) + xsimd::batch<int32_t>(127)) << 23;
+  return xsimd::select(u < vf(-87.3365f), vf(0.0f), p * xsimd::bitwise_cast<vf>(e));
 }
-ESM_HOT_INLINE vf v_sigmoid(const vf& x) { return vf(1.0f) / (vf(1.0f) + v_exp(-x)); }
-ESM_HOT_INLINE vf v_silu(const vf& x) { return x / (vf(1.0f) + v_exp(-x)); }
+// sigmoid and SiLU from e = e^-|x| (v_exp_neg), which never overflows:
+// sigmoid(x) = 1 / (1 + e) for x >= 0 and e / (1 + e) for x < 0, SiLU x
+// times that. Against e^-x over the whole range (clamped at both ends, 2^n
+// in two halves, two selects), 0.70 of the time (SiLU 0.289 -> 0.203 ns per
+// float, sigmoid 0.283 -> 0.205, one Zen 5 thread, L1-resident, 2026-12-25),
+// within 2.2e-7 relative of the exact value over [-100, 100]. Inline, unlike
+// xsimd::exp, which GCC kept out of line in the tools and tests: a call per
+// vector (M-gwc: 2.8% of the time in the call itself). The special values
+// are the scalar specification's: NaN stays NaN; sigmoid(-inf) = 0 and
+// SiLU(-inf) = -inf * 0 = NaN, as -inf / (1 + e^inf); SiLU(+inf) = +inf.
+ESM_HOT_INLINE vf v_sigmoid(const vf& x) {
+  const vf e = v_exp_neg(xsimd::bitwise_or(x, vf(-0.0f)));  // -|x|: the sign bit set
+  return xsimd::select(x < vf(0.0f), e, vf(1.0f)) / (vf(1.0f) + e);
+}
+ESM_HOT_INLINE vf v_silu(const vf& x) {
+  const vf e = v_exp_neg(xsimd::bitwise_or(x, vf(-0.0f)));
+  return xsimd::select(x < vf(0.0f), x * e, x) / (vf(1.0f) + e);
+}
 #else
 constexpr int kW = 4;
 struct vf {
