@@ -161,6 +161,35 @@ inline void conv_nd_ref(const float* x, const float* w, const float* bias, float
   }
 }
 
+// The geometry of a 2-d conv or transposed conv (P: Conv2dParams or ConvTranspose2dParams):
+// x: [N, Cin, H, W], w: [., ., KH, KW], out: [N, Cout, OH, OW] (the op's output shape).
+template <class P>
+inline ConvGeom conv2d_geom(const Shape& x, const Shape& w, const Shape& out, const P& p) {
+  ConvGeom g;
+  g.n = x[0], g.cin = x[1], g.cout = out[1], g.groups = p.groups;
+  g.in[1] = x[2], g.in[2] = x[3];
+  g.out[1] = out[2], g.out[2] = out[3];
+  g.k[1] = w[2], g.k[2] = w[3];
+  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  return g;
+}
+// The same in 3-d (P: Conv3dParams or ConvTranspose3dParams):
+// x: [N, Cin, D, H, W], w: [., ., KD, KH, KW], out: [N, Cout, OD, OH, OW].
+template <class P>
+inline ConvGeom conv3d_geom(const Shape& x, const Shape& w, const Shape& out, const P& p) {
+  ConvGeom g;
+  g.n = x[0], g.cin = x[1], g.cout = out[1], g.groups = p.groups;
+  g.in[0] = x[2], g.in[1] = x[3], g.in[2] = x[4];
+  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
+  g.k[0] = w[2], g.k[1] = w[3], g.k[2] = w[4];
+  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
+  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
+  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  return g;
+}
+
 }  // namespace detail
 
 // Output shape; throws esm::Error naming the offending parameter.
@@ -201,14 +230,7 @@ inline void conv2d_ref(const Tensor& x, const Tensor& w, const Tensor* bias, Ten
   const Shape out = conv2d_output_shape(x.shape(), w.shape(), p);
   detail::conv_check_bias(bias, w.dim(0), op);
   require_out(y, out, op);
-  detail::ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = w.dim(0), g.groups = p.groups;
-  g.in[1] = x.dim(2), g.in[2] = x.dim(3);
-  g.out[1] = out[2], g.out[2] = out[3];
-  g.k[1] = w.dim(2), g.k[2] = w.dim(3);
-  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const detail::ConvGeom g = detail::conv2d_geom(x.shape(), w.shape(), out, p);
   if (y.numel() == 0) return;
   detail::conv_nd_ref(x.data<float>(), w.data<float>(), bias ? bias->data<float>() : nullptr, y.data<float>(), g,
                       p.act, /*transposed=*/false);

@@ -68,14 +68,7 @@ inline void conv_transpose3d_ref(const Tensor& x, const Tensor& w, const Tensor*
   const Shape out = conv_transpose3d_output_shape(x.shape(), w.shape(), p);
   detail::conv_check_bias(bias, out[1], op);
   require_out(y, out, op);
-  detail::ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = out[1], g.groups = p.groups;
-  g.in[0] = x.dim(2), g.in[1] = x.dim(3), g.in[2] = x.dim(4);
-  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
-  g.k[0] = w.dim(2), g.k[1] = w.dim(3), g.k[2] = w.dim(4);
-  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const detail::ConvGeom g = detail::conv3d_geom(x.shape(), w.shape(), out, p);
   if (y.numel() == 0) return;
   detail::conv_nd_ref(x.data<float>(), w.data<float>(), bias ? bias->data<float>() : nullptr, y.data<float>(), g,
                       p.act, /*transposed=*/true);

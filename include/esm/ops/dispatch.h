@@ -617,19 +617,6 @@ inline void dispatch_conv(ConvOp op, const Tensor& x, const Tensor& w, const Ten
   }
 }
 
-// The geometry of a conv2d: x: [N, Cin, H, W], w: [Cout, Cin/G, KH, KW], out its output shape.
-inline ConvGeom conv2d_geom(const Shape& x, const Shape& w, const Shape& out, const Conv2dParams& p) {
-  ConvGeom g;
-  g.n = x[0], g.cin = x[1], g.cout = w[0], g.groups = p.groups;
-  g.in[1] = x[2], g.in[2] = x[3];
-  g.out[1] = out[2], g.out[2] = out[3];
-  g.k[1] = w[2], g.k[2] = w[3];
-  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
-  return g;
-}
-
 inline void conv2d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv2dParams& p,
                             const Bf16WeightCache* bf16w) {
   const char* op = "conv2d";
@@ -653,14 +640,7 @@ inline void conv_transpose2d_dispatch(const Tensor& x, const Tensor& w, const Te
   const Shape out = conv_transpose2d_output_shape(x.shape(), w.shape(), p);
   conv_check_bias(bias, out[1], op);
   require_out(y, out, op);
-  ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = out[1], g.groups = p.groups;
-  g.in[1] = x.dim(2), g.in[2] = x.dim(3);
-  g.out[1] = out[2], g.out[2] = out[3];
-  g.k[1] = w.dim(2), g.k[2] = w.dim(3);
-  g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const ConvGeom g = conv2d_geom(x.shape(), w.shape(), out, p);
   const int opad[3] = {0, p.output_pad_h, p.output_pad_w};
   dispatch_conv(ConvOp::ConvTranspose2d, x, w, bias, y, g, p.act, opad,
                 [&] { conv_transpose2d_ref(x, w, bias, y, p); });
@@ -674,14 +654,7 @@ inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias
   const Shape out = conv3d_output_shape(x.shape(), w.shape(), p);
   conv_check_bias(bias, w.dim(0), op);
   require_out(y, out, op);
-  ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = w.dim(0), g.groups = p.groups;
-  g.in[0] = x.dim(2), g.in[1] = x.dim(3), g.in[2] = x.dim(4);
-  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
-  g.k[0] = w.dim(2), g.k[1] = w.dim(3), g.k[2] = w.dim(4);
-  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const ConvGeom g = conv3d_geom(x.shape(), w.shape(), out, p);
   dispatch_conv(ConvOp::Conv3d, x, w, bias, y, g, p.act, nullptr, [&] { conv3d_ref(x, w, bias, y, p); }, bf16w);
 }
 inline void conv3d_dispatch(const Tensor& x, const Tensor& w, const Tensor* bias, Tensor& y, const Conv3dParams& p) {
@@ -696,14 +669,7 @@ inline void conv_transpose3d_dispatch(const Tensor& x, const Tensor& w, const Te
   const Shape out = conv_transpose3d_output_shape(x.shape(), w.shape(), p);
   conv_check_bias(bias, out[1], op);
   require_out(y, out, op);
-  ConvGeom g;
-  g.n = x.dim(0), g.cin = x.dim(1), g.cout = out[1], g.groups = p.groups;
-  g.in[0] = x.dim(2), g.in[1] = x.dim(3), g.in[2] = x.dim(4);
-  g.out[0] = out[2], g.out[1] = out[3], g.out[2] = out[4];
-  g.k[0] = w.dim(2), g.k[1] = w.dim(3), g.k[2] = w.dim(4);
-  g.stride[0] = p.stride_d, g.stride[1] = p.stride_h, g.stride[2] = p.stride_w;
-  g.pad[0] = p.pad_d, g.pad[1] = p.pad_h, g.pad[2] = p.pad_w;
-  g.dil[0] = p.dilation_d, g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
+  const ConvGeom g = conv3d_geom(x.shape(), w.shape(), out, p);
   const int opad[3] = {p.output_pad_d, p.output_pad_h, p.output_pad_w};
   dispatch_conv(ConvOp::ConvTranspose3d, x, w, bias, y, g, p.act, opad,
                 [&] { conv_transpose3d_ref(x, w, bias, y, p); });
