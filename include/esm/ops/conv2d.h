@@ -175,7 +175,7 @@ inline ConvGeom conv2d_geom(const Shape& x, const Shape& w, const Shape& out, co
   g.dil[1] = p.dilation_h, g.dil[2] = p.dilation_w;
   return g;
 }
-// The same in 3-d (P: Conv3dParams or ConvTranspose3dParams):
+// The same in 3-d (P: Conv3dParams or ConvTranspose3dParams; here, beside ConvGeom, for all four convs):
 // x: [N, Cin, D, H, W], w: [., ., KD, KH, KW], out: [N, Cout, OD, OH, OW].
 template <class P>
 inline ConvGeom conv3d_geom(const Shape& x, const Shape& w, const Shape& out, const P& p) {

@@ -252,11 +252,15 @@ ESM_ALWAYS_INLINE vf v_exp_neg(const vf& u) {
 // times that. Against e^-x over the whole range (clamped at both ends, 2^n
 // in two halves, two selects), 0.70 of the time (SiLU 0.289 -> 0.203 ns per
 // float, sigmoid 0.283 -> 0.205, one Zen 5 thread, L1-resident, 2026-12-25),
-// within 2.2e-7 relative of the exact value over [-100, 100]. Inline, unlike
-// xsimd::exp, which GCC kept out of line in the tools and tests: a call per
-// vector (M-gwc: 2.8% of the time in the call itself). The special values
-// are the scalar specification's: NaN stays NaN; sigmoid(-inf) = 0 and
-// SiLU(-inf) = -inf * 0 = NaN, as -inf / (1 + e^inf); SiLU(+inf) = +inf.
+// within 2.2e-7 relative of the exact value over [-100, 100] wherever that
+// is above 1e-30 in magnitude. Below x = -87.3365 e flushes to 0, so sigmoid
+// and SiLU give 0 and -0 where the exact values are under 1.2e-38 and
+// 1.1e-36 (the scalar specification keeps SiLU's, normal floats, down to
+// x = -88.72). Inline, unlike xsimd::exp, which GCC kept out of line in the
+// tools and tests: a call per vector (M-gwc: 2.8% of the time in the call
+// itself). The special values are the scalar specification's: NaN stays
+// NaN; sigmoid(-inf) = 0 and SiLU(-inf) = -inf * 0 = NaN, as
+// -inf / (1 + e^inf); SiLU(+inf) = +inf.
 ESM_HOT_INLINE vf v_sigmoid(const vf& x) {
   const vf e = v_exp_neg(xsimd::bitwise_or(x, vf(-0.0f)));  // -|x|: the sign bit set
   return xsimd::select(x < vf(0.0f), e, vf(1.0f)) / (vf(1.0f) + e);
