@@ -239,13 +239,14 @@ ESM_HOT_INLINE vf v_gelu(const vf& x) {
 // degree-7 series (truncation <= 5e-9 relative); 2^n is one exponent field,
 // since n >= -126 once u is clamped.
 ESM_ALWAYS_INLINE vf v_exp_neg(const vf& u) {
+  const vf lo(-87.3365f);  // ~ln(FLT_MIN): below it e^u is flushed to 0
   // max(lo, u): a NaN u passes through (the second operand is returned)
-  const vf uc = xsimd::max(vf(-87.3365f), u);
+  const vf uc = xsimd::max(lo, u);
   vf n;
   const vf r = exp_reduce(uc, n);
   const vf p = exp_series_tail(vfma(vfma(vf(1.0f / 5040.0f), r, vf(1.0f / 720.0f)), r, vf(1.0f / 120.0f)), r);
   const xsimd::batch<int32_t> e = (xsimd::to_int(n) + xsimd::batch<int32_t>(127)) << 23;
-  return xsimd::select(u < vf(-87.3365f), vf(0.0f), p * xsimd::bitwise_cast<vf>(e));
+  return xsimd::select(u < lo, vf(0.0f), p * xsimd::bitwise_cast<vf>(e));
 }
 // sigmoid and SiLU from e = e^-|x| (v_exp_neg), which never overflows:
 // sigmoid(x) = 1 / (1 + e) for x >= 0 and e / (1 + e) for x < 0, SiLU x
